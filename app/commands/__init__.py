@@ -1,0 +1,1 @@
+"""Subcommands of `sgdapp`, one module each (see sgdapp.app.cli)."""
