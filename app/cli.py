@@ -13,10 +13,7 @@ import pkgutil
 import sys
 
 from sgdapp.app import commands
-
-
-class CliError(Exception):
-    """A user-facing error: printed without a traceback, exit status 2."""
+from sgdapp.app.errors import CliError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,6 @@
+"""Test-wide settings: offscreen rendering, one torch thread per test process."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
