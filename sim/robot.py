@@ -1,0 +1,210 @@
+"""The stand-in's `Robot` and `Camera`: a simulated UR5e behind the same interfaces as the
+real arm.
+
+Servo targets are checked (finite, inside the joint limits) before they touch the actuators,
+and rate-limited to the arm's joint speed limits, as the real controller does. `sync()`
+advances the physics by one 500 Hz cycle; with `realtime=True` it also waits for the wall
+clock (teleoperation), otherwise it runs as fast as the CPU allows (data generation).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from sgdapp.drivers.interfaces import CameraFrame, CameraInfo, RobotError, RobotState
+from sgdapp.drivers.kinematics import UR5eKinematics
+from sgdapp.drivers.ur5e_model import (
+    ARM_JOINTS,
+    FINGER_JOINTS,
+    FINGER_TRAVEL,
+    FINGERTIP_SITES,
+    JOINT_LOWER,
+    JOINT_UPPER,
+    JOINT_VEL_MAX,
+    TCP_SITE,
+    finger_to_gripper,
+    gripper_to_finger,
+)
+from sgdapp.sim.camera import CameraConfig, RGBDLRenderer
+
+# UR5e "home" for tabletop work: the tool points down above the table's near half.
+HOME_Q = np.array([2.8408, -1.6867, 1.9446, -1.8287, -1.5708, -0.3007])  # TCP (0.45, 0, 0.25)
+GRIPPER_SPEED = 0.12  # m/s per finger at speed 1.0 (about 0.35 s from open to closed)
+
+
+@dataclass
+class _Ids:
+    qpos: np.ndarray
+    qvel: np.ndarray
+    act: np.ndarray
+    finger_qpos: np.ndarray
+    finger_act: np.ndarray
+    tcp: int
+    tips: tuple[int, int]
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel) -> _Ids:
+        return cls(
+            qpos=np.array([model.jnt_qposadr[model.joint(n).id] for n in ARM_JOINTS]),
+            qvel=np.array([model.jnt_dofadr[model.joint(n).id] for n in ARM_JOINTS]),
+            act=np.array([model.actuator(n.replace("_joint", "")).id for n in ARM_JOINTS]),
+            finger_qpos=np.array([model.jnt_qposadr[model.joint(n).id] for n in FINGER_JOINTS]),
+            finger_act=np.array([model.actuator(n.replace("_joint", "")).id for n in FINGER_JOINTS]),
+            tcp=model.site(TCP_SITE).id,
+            tips=(model.site(FINGERTIP_SITES[0]).id, model.site(FINGERTIP_SITES[1]).id),
+        )
+
+
+class SimRobot:
+    """`drivers.interfaces.Robot` on a MuJoCo model that contains the UR5e description."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, realtime: bool = False,
+                 kinematics: UR5eKinematics | None = None) -> None:
+        self.model, self.data = model, data
+        self.period = float(model.opt.timestep)
+        self.realtime = realtime
+        self.kin = kinematics or UR5eKinematics()
+        self.ids = _Ids.of(model)
+        self._q_cmd = data.qpos[self.ids.qpos].copy()
+        self._q_goal = self._q_cmd.copy()
+        self._finger_goal = 0.0
+        self._finger_cmd = 0.0
+        self._finger_rate = GRIPPER_SPEED
+        self._stopped = False
+        self._wall_start: float | None = None
+        self._sim_start = 0.0
+
+    # --- state ----------------------------------------------------------------------
+    def state(self) -> RobotState:
+        d, ids = self.data, self.ids
+        tcp = np.eye(4)
+        tcp[:3, :3] = d.site_xmat[ids.tcp].reshape(3, 3)
+        tcp[:3, 3] = d.site_xpos[ids.tcp]
+        travel = float(np.mean(d.qpos[ids.finger_qpos]))
+        return RobotState(
+            t=float(d.time),
+            q=d.qpos[ids.qpos].copy(),
+            qd=d.qvel[ids.qvel].copy(),
+            tcp=tcp,
+            gripper=finger_to_gripper(travel),
+            fingertips=np.stack([d.site_xpos[ids.tips[0]], d.site_xpos[ids.tips[1]]]).copy(),
+        )
+
+    @property
+    def joint_command(self) -> np.ndarray:
+        return self._q_goal.copy()
+
+    # --- commands -------------------------------------------------------------------
+    def reset_to(self, q: np.ndarray, gripper: float = 0.0) -> None:
+        """Teleport (simulation only): joints and gripper set, commands aligned, no motion."""
+        d, ids = self.data, self.ids
+        d.qpos[ids.qpos] = q
+        d.qvel[ids.qvel] = 0
+        travel = gripper_to_finger(gripper)
+        d.qpos[ids.finger_qpos] = travel
+        self._q_cmd = np.array(q, dtype=float)
+        self._q_goal = self._q_cmd.copy()
+        self._finger_goal = self._finger_cmd = travel
+        d.ctrl[ids.act] = self._q_cmd
+        d.ctrl[ids.finger_act] = travel
+        self._stopped = False
+        self._wall_start = None
+        mujoco.mj_forward(self.model, d)
+
+    def servo_joints(self, q: np.ndarray) -> None:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            self.stop()
+            raise RobotError(f"joint target is not a finite 6-vector: {q!r}")
+        if np.any(q < JOINT_LOWER) or np.any(q > JOINT_UPPER):
+            self.stop()
+            raise RobotError(f"joint target outside the limits: {np.round(q, 4).tolist()}")
+        self._stopped = False
+        self._q_goal = q
+
+    def servo_tcp(self, tcp: np.ndarray) -> None:
+        try:
+            q = self.kin.ik(tcp, self._q_goal)
+        except RobotError:
+            self.stop()
+            raise
+        self.servo_joints(q)
+
+    def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
+        if not (np.isfinite(position) and np.isfinite(speed)):
+            raise RobotError("gripper command is not finite")
+        self._finger_goal = gripper_to_finger(position)
+        self._finger_rate = GRIPPER_SPEED * float(np.clip(speed, 0.05, 1.0))
+
+    def stop(self) -> None:
+        """Hold the current position (the sim's stand-in for a controlled stop)."""
+        self._stopped = True
+        self._q_goal = self.data.qpos[self.ids.qpos].copy()
+        self._q_cmd = self._q_goal.copy()
+
+    # --- time -----------------------------------------------------------------------
+    def step_physics(self) -> None:
+        """One control cycle: rate-limit the commands, apply them, advance the physics."""
+        dt = self.period
+        dq = np.clip(self._q_goal - self._q_cmd, -JOINT_VEL_MAX * dt, JOINT_VEL_MAX * dt)
+        self._q_cmd = self._q_cmd + dq
+        df = np.clip(self._finger_goal - self._finger_cmd, -self._finger_rate * dt, self._finger_rate * dt)
+        self._finger_cmd = float(np.clip(self._finger_cmd + df, 0.0, FINGER_TRAVEL))
+        d = self.data
+        d.ctrl[self.ids.act] = self._q_cmd
+        d.ctrl[self.ids.finger_act] = self._finger_cmd
+        mujoco.mj_step(self.model, d)
+
+    def sync(self) -> RobotState:
+        self.step_physics()
+        if self.realtime:
+            now = time.monotonic()
+            if self._wall_start is None:
+                self._wall_start, self._sim_start = now, self.data.time
+            lag = (self.data.time - self._sim_start) - (now - self._wall_start)
+            if lag > 0:
+                time.sleep(lag)
+        return self.state()
+
+    def close(self) -> None:
+        self.stop()
+
+    def __enter__(self) -> SimRobot:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SimCamera:
+    """`drivers.interfaces.Camera` rendering the simulated scene, labels included."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, config: CameraConfig,
+                 label_of_geom: np.ndarray) -> None:
+        self.model, self.data, self.config = model, data, config
+        self._renderer = RGBDLRenderer(model, config, label_of_geom, camera_id=model.camera(config.name).id)
+        self.apply_pose()
+
+    def apply_pose(self) -> None:
+        """Move the model camera to the configured pose (nominal plus offset)."""
+        from sgdapp.sim.camera import mujoco_camera_pose
+
+        pos, quat = mujoco_camera_pose(self.config.T_base_camera)
+        cid = self.model.camera(self.config.name).id
+        self.model.cam_pos[cid] = pos
+        self.model.cam_quat[cid] = quat
+        self.model.cam_fovy[cid] = self.config.fovy_deg
+
+    @property
+    def info(self) -> CameraInfo:
+        return self.config.info()
+
+    def read(self, labels: bool = True) -> CameraFrame:
+        rgb, depth, lab = self._renderer.render(self.data, want_labels=labels)
+        return CameraFrame(t=float(self.data.time), rgb=rgb, depth=depth, labels=lab)
+
+    def close(self) -> None:
+        self._renderer.close()
