@@ -26,11 +26,11 @@ def rotation_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
-def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at(position: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
     """4x4 pose of an OpenCV-frame camera at `position` looking at `target`."""
     z = np.asarray(target, float) - np.asarray(position, float)
     z /= np.linalg.norm(z)
-    x = np.cross(z, up)
+    x = np.cross(z, np.asarray(up, float))
     if np.linalg.norm(x) < 1e-9:
         raise ValueError("camera looks straight along the up vector; give another up")
     x /= np.linalg.norm(x)
