@@ -1,0 +1,77 @@
+"""`sgdapp replay`: show an episode (or a whole dataset) in Rerun.
+
+Writes a `.rrd` (`--save`), opens a viewer (`--spawn`) or serves the recording over gRPC on
+127.0.0.1 only (`--serve`); the bare `rerun` binary would listen on every interface.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from sgdapp.app.errors import CliError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="replay an episode or dataset in Rerun",
+                       description="Log EPISODE.mcap (or every episode of DATASET) to Rerun.")
+    p.add_argument("target", type=Path, help="an episode .mcap file or a dataset folder")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--save", type=Path, metavar="OUT.rrd", help="write a Rerun recording file")
+    g.add_argument("--spawn", action="store_true", help="open a Rerun viewer (bound to 127.0.0.1)")
+    g.add_argument("--serve", action="store_true", help="serve over gRPC on 127.0.0.1 until interrupted")
+    p.add_argument("--port", type=int, default=9876, help="port for --serve / --spawn (default 9876)")
+    p.add_argument("--all", action="store_true", help="with a dataset: include failed and incomplete episodes")
+    p.add_argument("--point-stride", type=int, default=2, help="subsample the point cloud by this per axis")
+    p.set_defaults(func=run)
+
+
+def _episodes(target: Path, include_all: bool) -> list[tuple[str, Path]]:
+    from sgdapp.recorder.dataset import Dataset, DatasetError
+
+    if target.is_dir():
+        try:
+            ds = Dataset.open(target)
+        except DatasetError as exc:
+            raise CliError(str(exc)) from exc
+        entries = ds.episodes(include_incomplete=include_all, include_failed=include_all)
+        if not entries:
+            raise CliError(f"{target}: no episodes to replay" + ("" if include_all else " (try --all)"))
+        return [(f"episodes/{e.path.stem}", e.path) for e in entries]
+    if not target.is_file():
+        raise CliError(f"{target}: no such file or folder")
+    return [("", target)]
+
+
+def run(args: argparse.Namespace) -> int:
+    from sgdapp.recorder.reader import EpisodeError
+    from sgdapp.recorder.replay import ReplayConfig, save_rrd
+
+    if args.point_stride < 1:
+        raise CliError("--point-stride must be at least 1")
+    episodes = _episodes(args.target, args.all)
+    if args.save is not None:
+        out = args.save
+    else:
+        out = Path(tempfile.mkdtemp(prefix="sgdapp-replay-")) / f"{args.target.stem or 'replay'}.rrd"
+    try:
+        counts = save_rrd(episodes, out, config=ReplayConfig(point_stride=args.point_stride))
+    except EpisodeError as exc:
+        raise CliError(str(exc)) from exc
+    frames = sum(counts.values())
+    print(f"logged {len(counts)} episode(s), {frames} frames -> {out}", file=sys.stderr)
+    if args.save is not None:
+        return 0
+    cmd = [sys.executable, "-m", "rerun", "--bind", "127.0.0.1", "--port", str(args.port)]
+    if args.serve:
+        cmd.append("--serve-grpc")
+        print(f"serving on rerun+http://127.0.0.1:{args.port}/proxy (Ctrl-C to stop)", file=sys.stderr)
+    cmd.append(str(out))
+    try:
+        proc = subprocess.run(cmd, check=False)
+    except FileNotFoundError as exc:
+        raise CliError(f"cannot start the Rerun viewer: {exc}") from exc
+    return proc.returncode

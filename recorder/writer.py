@@ -1,0 +1,344 @@
+"""The episode writer: one MCAP file per episode, written off the control loop.
+
+`write()` only checks shapes and enqueues; a thread encodes (JPEG, 16-bit depth, protobuf),
+appends to zstd chunks and closes a chunk at least every `flush_interval_s` of wall-clock or
+device time, so a SIGKILL loses at most that much. A full queue drops the step and counts it:
+the count is logged, written to the file's metadata and returned in the report.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from sgdapp.drivers.interfaces import Action, CameraInfo, Observation
+from sgdapp.recorder import channels as ch
+from sgdapp.recorder import codec
+
+log = logging.getLogger(__name__)
+
+ACTION_SOURCES = ("teleop", "expert", "policy")
+
+
+class RecorderError(RuntimeError):
+    """Recording cannot go on (bad input or I/O failure); the message names file and frame."""
+
+
+def app_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("sgdapp")
+    except Exception:
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class WriterConfig:
+    """How an episode is written; defaults suit 10-30 Hz RGB-D on a small CPU."""
+
+    color_format: str = "jpeg"  # "jpeg" or "png" (lossless)
+    jpeg_quality: int = 90
+    queue_size: int = 64  # steps buffered between the control loop and the writer thread
+    flush_interval_s: float = 0.5  # close a chunk at least this often (wall clock and device time)
+    chunk_bytes: int = 8 << 20  # and whenever a chunk grows past this
+    compression: str = "zstd"  # "zstd", "lz4" or "none"
+    fsync: bool = True  # fsync on each flush: survives power loss, not just a killed process
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """What the MCAP metadata record says about an episode, known when it starts."""
+
+    task: str
+    robot: str
+    camera: CameraInfo
+    teleop: str = ""
+    seed: int | None = None
+    operator_note: str = ""
+    camera_model: str = "pinhole"
+    app_version: str = field(default_factory=app_version)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        c = self.camera
+        return {
+            "format_version": ch.FORMAT_VERSION, "task": self.task, "robot": self.robot,
+            "teleop": self.teleop, "seed": self.seed, "operator_note": self.operator_note,
+            "app_version": self.app_version, "camera_name": c.name, "camera_model": self.camera_model,
+            "width": int(c.width), "height": int(c.height),
+            "K": np.asarray(c.K, dtype=float).tolist(),
+            "T_base_camera": np.asarray(c.T_base_camera, dtype=float).tolist(), "extra": self.extra,
+        }
+
+
+def metadata_record(fields: dict[str, Any]) -> dict[str, str]:
+    """MCAP metadata maps strings to strings: every value is stored as JSON text."""
+    return {k: json.dumps(v, separators=(",", ":")) for k, v in fields.items()}
+
+
+@dataclass(frozen=True)
+class WriteReport:
+    path: Path
+    frames: int
+    dropped: int
+    duration: float
+    success: bool | None
+    writer_cpu_s: float
+    bytes: int
+
+
+_STOP = object()
+
+
+class EpisodeWriter:
+    """Write one episode. Use as a context manager or call `close()`; `write()` never blocks."""
+
+    def __init__(self, path: str | Path, info: EpisodeInfo, config: WriterConfig | None = None) -> None:
+        self.path = Path(path)
+        self.info = info
+        self.config = config or WriterConfig()
+        if self.config.color_format not in ("jpeg", "png"):
+            raise ValueError(f"color_format must be jpeg or png, not {self.config.color_format!r}")
+        self._shape = (int(info.camera.height), int(info.camera.width))
+        self._submitted = 0
+        self._written = 0
+        self._dropped = 0
+        self._last_t: float | None = None
+        self._first_t: float | None = None
+        self._error: BaseException | None = None
+        self._closed = False
+        self._cpu = 0.0
+        self._q: queue.Queue = queue.Queue(maxsize=self.config.queue_size)
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}[self.config.compression]
+        self._fh = open(self.path, "xb")  # noqa: SIM115 - never overwrite an existing episode; closed in close()
+        self._mcap = Writer(self._fh, chunk_size=self.config.chunk_bytes, compression=comp)
+        self._mcap.start(profile=ch.PROFILE, library=f"sgdapp {info.app_version}")
+        self._ids: dict[str, int] = {}
+        for spec in ch.ALL:
+            sid = self._mcap.register_schema(spec.schema, ch.schema_encoding(spec), ch.schema_bytes(spec))
+            self._ids[spec.topic] = self._mcap.register_channel(spec.topic, spec.encoding, sid)
+        self._mcap.add_metadata("sgdapp.recording", metadata_record(
+            {"started_utc": _dt.datetime.now(_dt.UTC).isoformat(), **info.to_json_dict()}))
+        self._fh.flush()
+        self._last_flush = time.monotonic()
+        self._unflushed_since_t: float | None = None
+        self._thread = threading.Thread(target=self._run, name=f"episode-writer:{self.path.name}", daemon=True)
+        self._thread.start()
+
+    # -- control-loop side ---------------------------------------------------------------
+    @property
+    def frames_submitted(self) -> int:
+        return self._submitted
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def _fail(self, what: str) -> RecorderError:
+        return RecorderError(f"{self.path}: frame {self._submitted}: {what}")
+
+    def write(self, obs: Observation, action: Action | None = None, qd: np.ndarray | None = None) -> bool:
+        """Queue one step (the observation and the command issued after it). False if dropped."""
+        self._raise_pending()
+        if self._closed:
+            raise self._fail("episode is already closed")
+        self._check(obs, action)
+        t = float(obs.t)
+        labels = None if obs.labels is None else np.array(obs.labels, copy=True)
+        item = ("step", t, np.array(obs.rgb, copy=True), np.array(obs.depth, dtype=np.float32, copy=True),
+                np.array(obs.K, dtype=float), np.array(obs.T_base_camera, dtype=float),
+                np.array(obs.q, dtype=float), None if qd is None else np.array(qd, dtype=float),
+                np.array(obs.tcp, dtype=float), float(obs.gripper), np.array(obs.h, dtype=float),
+                labels, action)
+        self._submitted += 1
+        if self._first_t is None:
+            self._first_t = t
+        self._last_t = t
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            self._dropped += 1
+            if self._dropped == 1 or self._dropped % 50 == 0:
+                log.warning("%s: writer queue full, dropped %d step(s) so far", self.path.name, self._dropped)
+            return False
+        return True
+
+    def event(self, name: str, t: float | None = None, **detail: Any) -> None:
+        """Log an event (start, stop, discard, success, note); events are never dropped."""
+        self._raise_pending()
+        stamp = t if t is not None else (self._last_t if self._last_t is not None else 0.0)
+        self._q.put(("event", float(stamp), name, detail))
+
+    def close(self, success: bool | None = None, note: str = "") -> WriteReport:
+        """Finish the file: stop event, metadata record with the outcome, summary, fsync."""
+        if self._closed:
+            raise self._fail("episode is already closed")
+        self._closed = True
+        if self._thread.is_alive():
+            t = self._last_t if self._last_t is not None else 0.0
+            if success:
+                self._q.put(("event", t, "success", {}))
+            self._q.put(("event", t, "stop", {"success": success, "dropped": self._dropped}))
+            self._q.put(_STOP)
+            self._thread.join()
+        try:
+            if self._error is not None:
+                raise RecorderError(f"{self.path}: writing failed: {self._error}") from self._error
+            if self._dropped:
+                log.warning("%s: %d of %d steps were dropped (writer queue full)",
+                            self.path.name, self._dropped, self._submitted)
+            duration = 0.0 if self._first_t is None else float(self._last_t - self._first_t)
+            fields = {**self.info.to_json_dict(), "success": success, "frames": self._written,
+                      "dropped_frames": self._dropped, "duration": duration, "complete": True,
+                      "note": note, "closed_utc": _dt.datetime.now(_dt.UTC).isoformat()}
+            self._mcap.add_metadata(ch.METADATA_NAME, metadata_record(fields))
+            self._mcap.finish()
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        finally:
+            self._fh.close()
+        return WriteReport(self.path, self._written, self._dropped, duration, success, self._cpu,
+                           self.path.stat().st_size)
+
+    def abort(self) -> None:
+        """Stop without a summary (the file stays readable up to its last chunk)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._q.put(_STOP)
+        self._thread.join()
+        self._fh.close()
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if not self._closed:
+            if exc_type is None:
+                self.close()
+            else:
+                self.abort()
+
+    def _raise_pending(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            self._closed = True
+            raise RecorderError(f"{self.path}: writing failed: {err}") from err
+
+    def _check(self, obs: Observation, action: Action | None) -> None:
+        H, W = self._shape
+        rgb, depth = np.asarray(obs.rgb), np.asarray(obs.depth)
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise self._fail(f"colour image must be HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
+        if rgb.shape[:2] != (H, W):
+            raise self._fail(f"colour image is {rgb.shape[1]}x{rgb.shape[0]} but the episode is {W}x{H} "
+                             "(resolution changed mid-episode)")
+        if depth.shape != (H, W):
+            raise self._fail(f"depth image is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]} "
+                             f"but the episode is {W}x{H}")
+        if obs.labels is not None and np.shape(obs.labels) != (H, W):
+            raise self._fail(f"label image shape {np.shape(obs.labels)} differs from the episode's {(H, W)}")
+        for name, val, shape in (("K", obs.K, (3, 3)), ("T_base_camera", obs.T_base_camera, (4, 4)),
+                                 ("q", obs.q, (6,)), ("tcp", obs.tcp, (4, 4)), ("h", obs.h, (9,))):
+            if np.shape(val) != shape:
+                raise self._fail(f"{name} has shape {np.shape(val)}, expected {shape}")
+            if not np.all(np.isfinite(val)):
+                raise self._fail(f"{name} is not finite")
+        if not np.isfinite(obs.t) or (self._last_t is not None and obs.t < self._last_t):
+            raise self._fail(f"time stamp {obs.t} is not monotonic (previous {self._last_t})")
+        if action is not None:
+            if np.shape(action.delta_xyz) != (3,) or not np.all(np.isfinite(action.delta_xyz)):
+                raise self._fail(f"action delta_xyz must be 3 finite numbers, got {action.delta_xyz!r}")
+            if action.source not in ACTION_SOURCES:
+                raise self._fail(f"action source {action.source!r} is not one of {ACTION_SOURCES}")
+
+    # -- writer thread -------------------------------------------------------------------
+    def _run(self) -> None:
+        started = False
+        wait = max(0.02, self.config.flush_interval_s / 4)
+        while True:
+            try:
+                item = self._q.get(timeout=wait)
+            except queue.Empty:
+                self._maybe_flush(None)
+                continue
+            if item is _STOP:
+                if not started and self._error is None:
+                    self._handle(("event", 0.0, "start", {"meta": self.info.to_json_dict()}))
+                return
+            if self._error is not None:
+                continue  # drain; the error is reported on the caller's next call
+            c0 = time.thread_time()
+            try:
+                if not started:  # stamped with the first sample's device time
+                    started = True
+                    self._handle(("event", item[1], "start", {"meta": self.info.to_json_dict()}))
+                self._handle(item)
+                self._maybe_flush(item[1])
+            except BaseException as exc:  # disk full, encoder failure: stop writing, report it
+                self._error = exc
+            self._cpu += time.thread_time() - c0
+
+    def _msg(self, topic: str, t: float, seq: int, data: bytes) -> None:
+        ns = max(0, round(t * 1e9))
+        self._mcap.add_message(self._ids[topic], log_time=ns, data=data, publish_time=ns, sequence=seq)
+
+    def _handle(self, item: tuple) -> None:
+        if item[0] == "event":
+            _, t, name, detail = item
+            self._msg(ch.EVENTS.topic, t, self._written, codec.encode_json(
+                {"timestamp": t, "event": name, "frame": self._written, "detail": detail}))
+            if self._unflushed_since_t is None:
+                self._unflushed_since_t = t
+            return
+        _, t, rgb, depth, K, Tbc, q, qd, tcp, grip, h, labels, action = item
+        i, cfg = self._written, self.config
+        H, W = depth.shape
+        self._msg(ch.CALIBRATION.topic, t, i, codec.encode_calibration(K, W, H, t))
+        self._msg(ch.COLOR.topic, t, i, codec.encode_color(rgb, t, cfg.color_format, cfg.jpeg_quality))
+        self._msg(ch.DEPTH.topic, t, i, codec.encode_mono16(codec.depth_to_mm(depth), t))
+        if labels is not None:
+            self._msg(ch.LABELS.topic, t, i, codec.encode_labels(labels, t))
+        self._msg(ch.TF.topic, t, i, codec.encode_tf(t, Tbc, tcp, h[3:9].reshape(2, 3)))
+        self._msg(ch.JOINTS.topic, t, i, codec.encode_joints(q, t, qd))
+        self._msg(ch.TCP.topic, t, i, codec.encode_tcp(tcp, t))
+        self._msg(ch.GRIPPER.topic, t, i, codec.encode_json(
+            {"timestamp": t, "position": grip, "h": [float(v) for v in h]}))
+        if action is not None:
+            self._msg(ch.ACTION.topic, t, i, codec.encode_json({
+                "timestamp": t, "delta_xyz": [float(v) for v in action.delta_xyz],
+                "delta_yaw": float(action.delta_yaw), "gripper": float(action.gripper),
+                "source": action.source}))
+        self._written += 1
+        if self._unflushed_since_t is None:
+            self._unflushed_since_t = t
+
+    def _maybe_flush(self, t: float | None) -> None:
+        if self._unflushed_since_t is None and t is None:
+            return
+        now = time.monotonic()
+        span = 0.0 if t is None or self._unflushed_since_t is None else t - self._unflushed_since_t
+        if now - self._last_flush >= self.config.flush_interval_s or span >= self.config.flush_interval_s:
+            self._mcap.flush()
+            if self.config.fsync:
+                os.fsync(self._fh.fileno())
+            self._last_flush = now
+            self._unflushed_since_t = None
+
+
+def report_dict(r: WriteReport) -> dict[str, Any]:
+    d = asdict(r)
+    d["path"] = str(r.path)
+    return d
