@@ -197,6 +197,7 @@ class SimCamera:
         self.model.cam_pos[cid] = pos
         self.model.cam_quat[cid] = quat
         self.model.cam_fovy[cid] = self.config.fovy_deg
+        mujoco.mj_camlight(self.model, self.data)  # the renderer reads the camera pose from data
 
     @property
     def info(self) -> CameraInfo:
