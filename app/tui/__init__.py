@@ -1,0 +1,1 @@
+"""The Textual application: one screen per mode (record, mask, train, deploy)."""
