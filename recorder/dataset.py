@@ -320,9 +320,12 @@ class Dataset:
         todo = list(self.unindexed())
         for e in self.entries:
             if e.path.is_file():
-                with EpisodeReader(e.path) as ep:
-                    if not ep.complete:
-                        todo.append(e.path)
+                try:
+                    with EpisodeReader(e.path) as ep:
+                        if not ep.complete:
+                            todo.append(e.path)
+                except EpisodeError as exc:
+                    errors.append(str(exc))
         for path in todo:
             try:
                 res = repair_episode(path, backup_dir=self.root / TRASH)
@@ -346,10 +349,14 @@ class Dataset:
                      objects: Sequence[str] | None = None) -> EpisodeEntry:
         """Replace an episode's `/labels` channel (atomic file replace) and update its sha256."""
         self._require_lock()
-        replace_labels(entry.path, labels, source=source, objects=objects)
-        entry.sha256 = sha256_of(entry.path)
+        current = next((e for e in self.entries if e.id == entry.id), None)
+        if current is None:
+            raise DatasetError(f"{self.index_path}: no episode {entry.id} in the index")
+        replace_labels(current.path, labels, source=source, objects=objects)
+        current.sha256 = sha256_of(current.path)
+        entry.sha256 = current.sha256
         self._save()
-        return entry
+        return current
 
 
 class _Lock:

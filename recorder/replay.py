@@ -83,8 +83,8 @@ def log_episode(ep: EpisodeReader, rec: rr.RecordingStream, prefix: str = "",
             else:
                 rgb = ep[i].rgb
                 rec.log(f"{p}world/points", rr.Points3D(pts, colors=rgb[pix[:, 0], pix[:, 1]], radii=0.002))
-        rec.log(f"{p}world/tcp", rr.Transform3D(translation=tcp[:3, 3], mat3x3=tcp[:3, :3]))
-        rec.log(f"{p}world/tcp", rr.TransformAxes3D(axis_length=0.05))
+        rec.log(f"{p}world/tcp", rr.Transform3D(translation=tcp[:3, 3], mat3x3=tcp[:3, :3]),
+                rr.TransformAxes3D(axis_length=0.05))
         for name, val in zip(names, arrs.q[i], strict=True):
             rec.log(name, rr.Scalars(float(val)))
         rec.log(f"{p}robot/gripper", rr.Scalars(float(arrs.gripper[i])))

@@ -118,6 +118,7 @@ class EpisodeWriter:
         self._first_t: float | None = None
         self._error: BaseException | None = None
         self._closed = False
+        self._success_logged = False
         self._cpu = 0.0
         self._q: queue.Queue = queue.Queue(maxsize=self.config.queue_size)
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
@@ -179,6 +180,7 @@ class EpisodeWriter:
         """Log an event (start, stop, discard, success, note); events are never dropped."""
         self._raise_pending()
         stamp = t if t is not None else (self._last_t if self._last_t is not None else 0.0)
+        self._success_logged |= name == "success"
         self._q.put(("event", float(stamp), name, detail))
 
     def close(self, success: bool | None = None, note: str = "") -> WriteReport:
@@ -188,7 +190,7 @@ class EpisodeWriter:
         self._closed = True
         if self._thread.is_alive():
             t = self._last_t if self._last_t is not None else 0.0
-            if success:
+            if success and not self._success_logged:
                 self._q.put(("event", t, "success", {}))
             self._q.put(("event", t, "stop", {"success": success, "dropped": self._dropped}))
             self._q.put(_STOP)
