@@ -1,0 +1,129 @@
+"""The mock controller's emulation of our URScript control program (see `urscript.py`).
+
+The mock does not interpret URScript; it recognises our program by its marker, recovers its
+numbers with `urscript.parse`, and runs the same state machine in Python once per cycle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from sgdapp.drivers.interfaces import UnreachableTargetError
+from sgdapp.drivers.urscript import Mode, ProgramConfig, ProgramState
+
+
+@dataclass
+class Command:
+    """What the program asks the arm to do this cycle."""
+
+    q: np.ndarray  # joint target for this cycle
+    servoing: bool  # True: a client target; False: holding or decelerating
+
+
+class Decelerator:
+    """stopj(a): slow the commanded joint motion to rest along its current direction."""
+
+    def __init__(self, q: np.ndarray, v: np.ndarray, decel: float) -> None:
+        self.q = q.copy()
+        self.v = v.copy()
+        self.decel = decel
+
+    def step(self, dt: float) -> np.ndarray:
+        speed = float(np.max(np.abs(self.v)))
+        if speed > 0.0:
+            new = max(0.0, speed - self.decel * dt)
+            self.v *= new / speed
+            self.q = self.q + self.v * dt
+        return self.q
+
+    @property
+    def done(self) -> bool:
+        return not np.any(self.v)
+
+
+class ProgramEmulator:
+    """Runs our control program's semantics against register values."""
+
+    def __init__(self, config: ProgramConfig, q_now: np.ndarray) -> None:
+        self.config = config
+        self.state = ProgramState.READY
+        self.last_seq: int | None = None
+        self.stale = 0
+        self.echo = 0
+        self._q_cmd = np.asarray(q_now, dtype=np.float64).copy()
+        self._v_cmd = np.zeros(6)
+        self._decel: Decelerator | None = None
+        self.servo_log: list[tuple[int, float]] = []  # (seq, monotonic time) when first servoed
+
+    def _halt(self, code: ProgramState) -> None:
+        self.state = code
+        self._decel = Decelerator(self._q_cmd, self._v_cmd, self.config.stop_deceleration)
+
+    def _hold(self, dt: float) -> Command:
+        if self._decel is not None:
+            q = self._decel.step(dt)
+            self._v_cmd = self._decel.v.copy()
+            self._q_cmd = q.copy()
+            if self._decel.done:
+                self._decel = None
+        else:
+            self._v_cmd[:] = 0.0
+        return Command(self._q_cmd.copy(), servoing=False)
+
+    def step(self, seq: int, mode: int, target: np.ndarray,
+             ik: Callable[[np.ndarray, np.ndarray], np.ndarray], now: float) -> Command:
+        """One controller cycle. `ik(pose6, q_near)` plays get_inverse_kin."""
+        cfg = self.config
+        dt = cfg.dt
+        if self.last_seq is None:
+            self.last_seq = seq
+        if seq != self.last_seq:
+            self.stale = 0
+            self.last_seq = seq
+            fresh = True
+        else:
+            self.stale += 1
+            fresh = False
+        self.echo = seq
+        if self.state.halted:
+            if mode == Mode.IDLE and self.stale == 0:
+                self.state = ProgramState.READY
+            return self._hold(dt)
+        if mode == Mode.STOP:
+            self._halt(ProgramState.HALT_STOP)
+            return self._hold(dt)
+        if mode == Mode.IDLE:
+            if self.state == ProgramState.SERVOING:
+                self._decel = Decelerator(self._q_cmd, self._v_cmd, cfg.stop_deceleration)
+            self.state = ProgramState.READY
+            return self._hold(dt)
+        if self.stale > cfg.watchdog_cycles:
+            self._halt(ProgramState.HALT_WATCHDOG)
+            return self._hold(dt)
+        if mode not in (Mode.SERVO_JOINTS, Mode.SERVO_TCP):
+            return self._hold(dt)
+        q = np.asarray(target, dtype=np.float64)
+        if mode == Mode.SERVO_TCP:
+            try:
+                q = ik(q, self._q_cmd)
+            except UnreachableTargetError:
+                self._halt(ProgramState.HALT_IK)
+                return self._hold(dt)
+        lo, hi = np.asarray(cfg.q_min), np.asarray(cfg.q_max)
+        if not np.all(np.isfinite(q)) or np.any(q < lo) or np.any(q > hi):
+            self._halt(ProgramState.HALT_LIMIT)
+            return self._hold(dt)
+        self._decel = None
+        self._v_cmd = (q - self._q_cmd) / dt
+        self._q_cmd = q.copy()
+        self.state = ProgramState.SERVOING
+        if fresh:
+            self.servo_log.append((seq, now))
+            del self.servo_log[:-5000]
+        return Command(q.copy(), servoing=True)
+
+    def protective_stop(self, decel: float) -> None:
+        """Safety system stop: decelerate hard; the program is then stopped by the controller."""
+        self._decel = Decelerator(self._q_cmd, self._v_cmd, decel)

@@ -1,0 +1,723 @@
+"""A mock UR e-Series controller: real RTDE, dashboard, script and gripper servers on loopback.
+
+Behind the sockets a backend arm (anything implementing `drivers.interfaces.Robot`: the MuJoCo
+stand-in in the app, `KinematicArm` in protocol tests) is stepped at 500 Hz. RTDE streams its
+state with the official field types, the control program our driver uploads is recognised and
+its register semantics emulated (watchdog included), the dashboard and gripper answer with the
+replies real clients compare byte for byte, and robot/safety modes move as a controller's do.
+Faults (protective stop, dropped connections, a stalled stream, added latency, a controller
+that never starts the program) can be injected for tests.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from sgdapp.drivers import rtde_protocol as rp
+from sgdapp.drivers import ur5e_dh, urscript
+from sgdapp.drivers.interfaces import Robot, RobotState
+from sgdapp.drivers.mock_net import TcpServer
+from sgdapp.drivers.mock_program import ProgramEmulator
+from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
+
+log = logging.getLogger(__name__)
+
+# Robot modes, safety modes, runtime states (RTDE.md).
+POWER_OFF, IDLE, RUNNING = 3, 5, 7
+SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP = 1, 3
+RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
+ROBOT_MODE_NAMES = {POWER_OFF: "POWER_OFF", IDLE: "IDLE", RUNNING: "RUNNING"}
+SAFETY_MODE_NAMES = {SAFETY_NORMAL: "NORMAL", SAFETY_PROTECTIVE_STOP: "PROTECTIVE_STOP"}
+
+IK = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class MockPorts:
+    rtde: int = 30004
+    dashboard: int = 29999
+    primary: int = 30001
+    secondary: int = 30002
+    realtime: int = 30003
+    gripper: int = 63352
+
+    def offset(self, n: int) -> MockPorts:
+        return MockPorts(*(p + n for p in (self.rtde, self.dashboard, self.primary, self.secondary,
+                                           self.realtime, self.gripper)))
+
+    @staticmethod
+    def ephemeral() -> MockPorts:
+        """Port 0 everywhere: the OS picks free ports (parallel tests never clash)."""
+        return MockPorts(0, 0, 0, 0, 0, 0)
+
+
+@dataclass
+class MockConfig:
+    host: str = "127.0.0.1"
+    ports: MockPorts = field(default_factory=MockPorts)
+    version: tuple[int, int, int, int] = (5, 11, 1, 108318)
+    frequency: float = 500.0
+    powered: bool = False  # start RUNNING (brakes released) instead of POWER_OFF
+    power_on_delay: float = 0.05  # s from 'power on' to IDLE and from 'brake release' to RUNNING
+    protective_unlock_delay: float = 5.0  # s after a protective stop before unlocking is allowed
+    protective_decel: float = 20.0  # rad/s^2 the safety system brakes with
+    remote_control: bool = True
+    fieldbus_lower_registers: bool = False  # answer IN_USE for input registers 0-23
+    serial_number: str = "20235500001"
+    polyscope: str = "URSoftware 5.11.1.108318 (Nov 12 2021)"
+
+
+@dataclass
+class Faults:
+    """Live fault switches (set attributes while the mock runs)."""
+
+    stalled: bool = False  # keep connections open but send no state packages
+    latency: float = 0.0  # s added to the state stream and to applying inputs
+    refuse_programs: bool = False  # accept uploads but never start them
+
+
+class _RTDEConnection:
+    """Per-client RTDE session state; replies and streamed packets share one send path."""
+
+    def __init__(self, sock: socket.socket, conn_id: int) -> None:
+        self.sock = sock
+        self.id = conn_id
+        self.lock = threading.Lock()
+        self.version = 1
+        self.outputs: dict[int, tuple[rp.Recipe, int]] = {}  # id -> (recipe, period in ticks)
+        self.inputs: dict[int, rp.Recipe] = {}
+        self.started = False
+        self.pending = b""
+        self.sent = 0
+        self.skipped = 0
+
+    def reply(self, data: bytes) -> None:
+        with self.lock:
+            if self.pending:
+                self.sock.sendall(self.pending)
+                self.pending = b""
+            self.sock.sendall(data)
+
+    def stream(self, data: bytes) -> None:
+        """Send without blocking; skip (not queue) when the client reads slowly."""
+        with self.lock:
+            try:
+                if self.pending:
+                    n = self.sock.send(self.pending, socket.MSG_DONTWAIT)
+                    self.pending = self.pending[n:]
+                    if self.pending:
+                        self.skipped += 1
+                        return
+                n = self.sock.send(data, socket.MSG_DONTWAIT)
+                self.pending = data[n:]
+                self.sent += 1
+            except BlockingIOError:
+                self.skipped += 1
+            except OSError:
+                self.started = False
+
+
+class MockURController:
+    """Start with `start()` (or a `with` block); ports in `.ports` are the bound ones."""
+
+    def __init__(self, backend: Robot, config: MockConfig | None = None, ik: IK | None = None) -> None:
+        self.backend = backend
+        self.config = config or MockConfig()
+        self.faults = Faults()
+        self._ik: IK = ik or (lambda T, q: ur5e_dh.ik(T, q))
+        self._lock = threading.RLock()
+        self._state: RobotState = backend.state()
+        self.robot_mode = RUNNING if self.config.powered else POWER_OFF
+        self.safety_mode = SAFETY_NORMAL
+        self._pending_mode: tuple[float, int] | None = None
+        self._protective_since = 0.0
+        self.program: ProgramEmulator | None = None
+        self.program_name = "<unnamed>"
+        self.loaded_urp: str | None = None
+        self.scripts: list[str] = []
+        self._inputs: dict[str, object] = {name: (0.0 if t == "DOUBLE" else 0)
+                                           for name, t in rp.INPUT_TYPES.items()}
+        self._outputs_regs: dict[str, object] = {}
+        self._input_queue: collections.deque[tuple[float, str, object]] = collections.deque()
+        self._held_inputs: dict[str, int] = {}
+        self._rtde_conns: dict[int, _RTDEConnection] = {}
+        self._next_conn = 1
+        self._snapshots: collections.deque[tuple[float, dict[str, object]]] = collections.deque()
+        self._snapshot: dict[str, object] = {}
+        self._q_cmd = self._state.q.copy()
+        self._prev_tcp = self._state.tcp.copy()
+        self._tick = 0
+        self._t0 = time.monotonic()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self.cycle_overruns = 0
+        self.gripper = _GripperEmulator(backend)
+        host, ports = self.config.host, self.config.ports
+        self._servers = {
+            "rtde": TcpServer("rtde", host, ports.rtde, self._serve_rtde),
+            "dashboard": TcpServer("dashboard", host, ports.dashboard, self._serve_dashboard),
+            "primary": TcpServer("primary", host, ports.primary, self._serve_script),
+            "secondary": TcpServer("secondary", host, ports.secondary, self._serve_script),
+            "realtime": TcpServer("realtime", host, ports.realtime, self._serve_script),
+            "gripper": TcpServer("gripper", host, ports.gripper, self.gripper.serve),
+        }
+        self._update_snapshot()
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> MockURController:
+        started = []
+        try:
+            for server in self._servers.values():
+                server.start()
+                started.append(server)
+        except OSError:
+            for s in started:
+                s.close()
+            raise
+        self._running = True
+        self._thread = threading.Thread(target=self._control_loop, name="mock-ur-control", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for server in self._servers.values():
+            server.close()
+
+    def __enter__(self) -> MockURController:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def ports(self) -> MockPorts:
+        s = self._servers
+        return MockPorts(s["rtde"].port, s["dashboard"].port, s["primary"].port, s["secondary"].port,
+                         s["realtime"].port, s["gripper"].port)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.config.frequency
+
+    # -- fault injection -----------------------------------------------------------------------
+
+    def trigger_protective_stop(self) -> None:
+        with self._lock:
+            self.safety_mode = SAFETY_PROTECTIVE_STOP
+            self._protective_since = time.monotonic()
+            if self.program is not None:
+                self.program.protective_stop(self.config.protective_decel)
+            self._stop_program("protective stop")
+
+    def drop_connections(self) -> None:
+        """Close every client connection on every port (the servers keep listening)."""
+        for server in self._servers.values():
+            server.drop_clients()
+
+    # -- observation for tests -----------------------------------------------------------------
+
+    def robot_state(self) -> RobotState:
+        with self._lock:
+            return self._state
+
+    @property
+    def program_running(self) -> bool:
+        return self.program is not None and self._program_playing
+
+    _program_playing = False
+
+    # -- the 500 Hz loop -----------------------------------------------------------------------
+
+    def _control_loop(self) -> None:
+        period = self.period
+        next_t = time.monotonic()
+        while self._running:
+            try:
+                self._cycle()
+            except Exception:
+                log.exception("mock controller cycle failed")
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -period:
+                self.cycle_overruns += 1
+                next_t = time.monotonic()
+
+    def _cycle(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._apply_inputs(now)
+            self._advance_modes(now)
+            q_cmd = self._command(now)
+            if q_cmd is not None:
+                self._q_cmd = q_cmd
+                self.backend.servo_joints(q_cmd)
+            self.gripper.apply()
+            self._prev_tcp = self._state.tcp
+            self._state = self.backend.sync()
+            self.gripper.step(self._state.gripper)
+            self._tick += 1
+            self._update_snapshot()
+            snapshot = self._snapshot
+            if self.faults.latency > 0:
+                cutoff = now - self.faults.latency
+                self._snapshots.append((now, snapshot))
+                while len(self._snapshots) > 1 and self._snapshots[1][0] <= cutoff:
+                    self._snapshots.popleft()
+                snapshot = self._snapshots[0][1]
+            else:
+                self._snapshots.clear()
+            conns = list(self._rtde_conns.values())
+        if self.faults.stalled:
+            return
+        for conn in conns:
+            if not conn.started:
+                continue
+            for recipe, every in list(conn.outputs.values()):
+                if self._tick % every == 0:
+                    try:
+                        conn.stream(rp.pack_data(recipe, snapshot))
+                    except rp.RTDEProtocolError:
+                        log.exception("cannot pack output recipe")
+
+    def _apply_inputs(self, now: float) -> None:
+        q = self._input_queue
+        while q and q[0][0] <= now - self.faults.latency:
+            _, name, value = q.popleft()
+            self._inputs[name] = value
+
+    def _advance_modes(self, now: float) -> None:
+        if self._pending_mode is not None and now >= self._pending_mode[0]:
+            self.robot_mode = self._pending_mode[1]
+            self._pending_mode = None
+
+    def _command(self, now: float) -> np.ndarray | None:
+        """The joint target for this cycle, or None to leave the backend alone."""
+        prog = self.program
+        if self.robot_mode != RUNNING:
+            return self._q_cmd  # brakes hold
+        if prog is None:
+            return self._q_cmd
+        regs = prog.config.registers
+        seq = int(self._inputs[f"input_int_register_{regs.seq}"])  # type: ignore[call-overload]
+        mode = int(self._inputs[f"input_int_register_{regs.mode}"])  # type: ignore[call-overload]
+        target = np.array([self._inputs[f"input_double_register_{i}"] for i in regs.targets], dtype=float)
+        if not self._program_playing:
+            cmd = prog._hold(prog.config.dt)  # finish a safety deceleration, then stay
+            return cmd.q
+        cmd = prog.step(seq, mode, target, lambda p, qn: self._ik(pose_to_matrix(p), qn), now)
+        self._outputs_regs[f"output_int_register_{regs.state}"] = int(prog.state)
+        self._outputs_regs[f"output_int_register_{regs.echo}"] = int(prog.echo)
+        return cmd.q
+
+    def _update_snapshot(self) -> None:
+        st = self._state
+        dt = self.period
+        tcp_pose = matrix_to_pose(st.tcp)
+        lin = (st.tcp[:3, 3] - self._prev_tcp[:3, 3]) / dt
+        playing = self._program_playing
+        powered = self.robot_mode in (IDLE, RUNNING)
+        robot_bits = (1 if powered else 0) | (2 if playing else 0)
+        safety_bits = 1 | (4 if self.safety_mode == SAFETY_PROTECTIVE_STOP else 0)
+        zeros6 = (0.0,) * 6
+        snap = dict(_DEFAULT_OUTPUTS)
+        snap.update(self._inputs_as_outputs())
+        snap.update(self._outputs_regs)
+        snap.update({
+            "timestamp": time.monotonic() - self._t0,
+            "actual_q": tuple(st.q), "actual_qd": tuple(st.qd),
+            "target_q": tuple(self._q_cmd), "target_qd": tuple(st.qd), "target_qdd": zeros6,
+            "actual_TCP_pose": tuple(tcp_pose), "target_TCP_pose": tuple(tcp_pose),
+            "actual_TCP_speed": (*lin, 0.0, 0.0, 0.0), "target_TCP_speed": (*lin, 0.0, 0.0, 0.0),
+            "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
+            "safety_status": self.safety_mode,
+            "runtime_state": RUNTIME_PLAYING if playing else RUNTIME_STOPPED,
+            "robot_status_bits": robot_bits, "safety_status_bits": safety_bits,
+            "speed_scaling": 1.0, "target_speed_fraction": 1.0,
+            "joint_mode": (253 if self.robot_mode == RUNNING else 229,) * 6,
+            "joint_temperatures": (30.0,) * 6, "actual_main_voltage": 48.0,
+            "actual_robot_voltage": 48.0 if powered else 0.0,
+            "actual_joint_voltage": (48.0 if powered else 0.0,) * 6,
+            "actual_execution_time": 0.2, "payload": 1.0, "tool_mode": 0,
+        })
+        self._snapshot = snap
+
+    def _inputs_as_outputs(self) -> dict[str, object]:
+        return {k: v for k, v in self._inputs.items() if k in rp.OUTPUT_TYPES}
+
+    # -- programs ------------------------------------------------------------------------------
+
+    def _start_program(self, text: str) -> None:
+        with self._lock:
+            self.scripts.append(text)
+            del self.scripts[:-20]
+            if not self.config.remote_control:
+                log.warning("mock: script rejected, not in remote control")
+                return
+            if self.faults.refuse_programs:
+                log.info("mock: fault injection, program upload ignored")
+                return
+            stripped = text.lstrip()
+            if stripped.startswith("sec "):
+                return  # secondary programs run beside the main one; nothing to emulate
+            if self.robot_mode != RUNNING or self.safety_mode != SAFETY_NORMAL:
+                log.warning("mock: cannot start program, robot not running or not safe")
+                return
+            cfg = urscript.parse(text)
+            if cfg is None:
+                # A foreign program replaces ours; we do not emulate it, so it "ends" at once.
+                self._stop_program("replaced by a foreign program")
+                return
+            cfg = replace(cfg)
+            self.program = ProgramEmulator(cfg, self._q_cmd)
+            self.program_name = urscript.PROGRAM_NAME
+            self._outputs_regs[f"output_int_register_{cfg.registers.state}"] = int(self.program.state)
+            self._program_playing = True
+
+    def _stop_program(self, why: str) -> None:
+        if self._program_playing:
+            log.info("mock: program stopped (%s)", why)
+        self._program_playing = False
+
+    def _serve_script(self, sock: socket.socket) -> None:
+        """Collect text; a program is complete at a top-level `end` line (or on disconnect)."""
+        buf = ""
+        sock.settimeout(None)
+        while True:
+            data = sock.recv(65536)
+            if not data:
+                break
+            buf += data.decode("utf-8", "replace")
+            while True:
+                program, buf = _take_program(buf)
+                if program is None:
+                    break
+                self._start_program(program)
+        if buf.strip():
+            self._start_program(buf)
+
+    # -- RTDE server ---------------------------------------------------------------------------
+
+    def _serve_rtde(self, sock: socket.socket) -> None:
+        # A small send buffer makes a slow reader visible within a second (then we skip).
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 32768)
+        with self._lock:
+            conn = _RTDEConnection(sock, self._next_conn)
+            self._next_conn += 1
+            self._rtde_conns[conn.id] = conn
+        parser = rp.PacketParser()
+        try:
+            while True:
+                data = sock.recv(65536)
+                if not data:
+                    return
+                for pkt in parser.feed(data):
+                    self._handle_rtde(conn, pkt)
+        except rp.RTDEProtocolError as exc:
+            log.warning("mock RTDE: closing connection %d on protocol error: %s", conn.id, exc)
+        finally:
+            with self._lock:
+                conn.started = False
+                self._rtde_conns.pop(conn.id, None)
+                for name in [n for n, c in self._held_inputs.items() if c == conn.id]:
+                    del self._held_inputs[name]
+
+    def _handle_rtde(self, conn: _RTDEConnection, pkt: rp.Packet) -> None:
+        t = pkt.ptype
+        if t == rp.REQUEST_PROTOCOL_VERSION:
+            version = rp.unpack_version_request(pkt.payload)
+            ok = version == rp.PROTOCOL_VERSION
+            if ok:
+                conn.version = version
+            conn.reply(rp.pack_packet(t, bytes([1 if ok else 0])))
+        elif t == rp.GET_URCONTROL_VERSION:
+            conn.reply(rp.pack_controller_version(*self.config.version))
+        elif t == rp.CONTROL_PACKAGE_SETUP_OUTPUTS:
+            freq, names = rp.unpack_setup_outputs_request(pkt.payload)
+            types = [rp.OUTPUT_TYPES.get(n, rp.NOT_FOUND) for n in names]
+            max_f = self.config.frequency
+            ok = names and rp.NOT_FOUND not in types and 0 < freq <= max_f
+            rid = 0
+            if ok:
+                rid = len(conn.outputs) + 1
+                every = max(1, round(max_f / freq))
+                conn.outputs[rid] = (rp.Recipe(rid, tuple(names), tuple(types)), every)
+            conn.reply(rp.pack_setup_reply(t, rid, types))
+        elif t == rp.CONTROL_PACKAGE_SETUP_INPUTS:
+            names = rp.split_names(pkt.payload)
+            types = []
+            with self._lock:
+                for n in names:
+                    typ = rp.INPUT_TYPES.get(n, rp.NOT_FOUND)
+                    holder = self._held_inputs.get(n)
+                    if typ != rp.NOT_FOUND and holder is not None and holder != conn.id:
+                        typ = rp.IN_USE
+                    if typ != rp.NOT_FOUND and self.config.fieldbus_lower_registers and _lower_register(n):
+                        typ = rp.IN_USE
+                    types.append(typ)
+                ok = names and all(x not in (rp.NOT_FOUND, rp.IN_USE) for x in types)
+                rid = 0
+                if ok:
+                    rid = len(conn.inputs) + 1
+                    conn.inputs[rid] = rp.Recipe(rid, tuple(names), tuple(types))
+                    for n in names:
+                        self._held_inputs[n] = conn.id
+            conn.reply(rp.pack_setup_reply(t, rid, types))
+        elif t == rp.CONTROL_PACKAGE_START:
+            ok = bool(conn.outputs) or bool(conn.inputs)
+            conn.reply(rp.pack_packet(t, bytes([1 if ok else 0])))
+            conn.started = ok and bool(conn.outputs)
+        elif t == rp.CONTROL_PACKAGE_PAUSE:
+            conn.started = False
+            conn.reply(rp.pack_packet(t, bytes([1])))
+        elif t == rp.DATA_PACKAGE:
+            if not pkt.payload or pkt.payload[0] not in conn.inputs:
+                raise rp.RTDEProtocolError("data package for an unknown input recipe")
+            values = conn.inputs[pkt.payload[0]].unpack(pkt.payload)
+            now = time.monotonic()
+            with self._lock:
+                for name, value in values.items():
+                    if isinstance(value, float) and not math.isfinite(value):
+                        continue  # the controller keeps the last finite register value
+                    self._input_queue.append((now, name, value))
+        elif t == rp.TEXT_MESSAGE:
+            rp.unpack_text_message(pkt.payload)
+        else:
+            raise rp.RTDEProtocolError(f"unexpected packet type {t}")
+
+    # -- dashboard -----------------------------------------------------------------------------
+
+    def _serve_dashboard(self, sock: socket.socket) -> None:
+        sock.sendall(b"Connected: Universal Robots Dashboard Server\n")
+        f = sock.makefile("rb")
+        try:
+            for raw in f:
+                cmd = raw.decode("utf-8", "replace").strip()
+                if cmd in ("quit",):
+                    sock.sendall(b"Disconnected\n")
+                    return
+                if cmd == "shutdown":
+                    sock.sendall(b"Shutting down\n")
+                    return
+                sock.sendall((self.dashboard_reply(cmd) + "\n").encode("utf-8"))
+        finally:
+            f.close()
+
+    def dashboard_reply(self, cmd: str) -> str:
+        """The one-line reply to one dashboard command (and its effect)."""
+        now = time.monotonic()
+        lower = cmd.lower()
+        with self._lock:
+            if lower == "power on":
+                if self.robot_mode == POWER_OFF:
+                    self._pending_mode = (now + self.config.power_on_delay, IDLE)
+                return "Powering on"
+            if lower == "power off":
+                self.robot_mode = POWER_OFF
+                self._pending_mode = None
+                self._stop_program("power off")
+                return "Powering off"
+            if lower == "brake release":
+                if self.robot_mode in (IDLE, POWER_OFF) or self._pending_mode:
+                    at = max(now, self._pending_mode[0] if self._pending_mode else now)
+                    self._pending_mode = (at + self.config.power_on_delay, RUNNING)
+                return "Brake releasing"
+            if lower == "play":
+                if (self.loaded_urp is None or self.robot_mode != RUNNING
+                        or self.safety_mode != SAFETY_NORMAL):
+                    return "Failed to execute: play"
+                return "Starting program"
+            if lower == "stop":
+                self._stop_program("dashboard stop")
+                return "Stopped"
+            if lower == "pause":
+                self._stop_program("dashboard pause")
+                return "Pausing program"
+            if lower == "robotmode":
+                return f"Robotmode: {ROBOT_MODE_NAMES.get(self.robot_mode, 'IDLE')}"
+            if lower == "safetymode":
+                return f"Safetymode: {SAFETY_MODE_NAMES.get(self.safety_mode, 'NORMAL')}"
+            if lower == "safetystatus":
+                return f"Safetystatus: {SAFETY_MODE_NAMES.get(self.safety_mode, 'NORMAL')}"
+            if lower == "unlock protective stop":
+                if self.safety_mode != SAFETY_PROTECTIVE_STOP:
+                    return "Protective stop releasing"
+                if now - self._protective_since < self.config.protective_unlock_delay:
+                    return ("Cannot unlock protective stop until 5s after occurrence. "
+                            "Always inspect cause of protective stop before unlocking")
+                self.safety_mode = SAFETY_NORMAL
+                return "Protective stop releasing"
+            if lower == "close safety popup":
+                return "closing safety popup"
+            if lower == "close popup":
+                return "closing popup"
+            if lower == "running":
+                return f"Program running: {'true' if self._program_playing else 'false'}"
+            if lower == "programstate":
+                name = self.program_name if self._program_playing else (self.loaded_urp or "<unnamed>")
+                return f"{'PLAYING' if self._program_playing else 'STOPPED'} {name}"
+            if lower == "polyscopeversion":
+                return self.config.polyscope
+            if lower == "get serial number":
+                return self.config.serial_number
+            if lower == "get robot model":
+                return "UR5"
+            if lower == "is in remote control":
+                return "true" if self.config.remote_control else "false"
+            if lower == "get loaded program":
+                return f"Loaded program: {self.loaded_urp}" if self.loaded_urp else "No program loaded"
+            if lower.startswith("load "):
+                self.loaded_urp = cmd[5:].strip()
+                return f"Loading program: {self.loaded_urp}"
+            if lower == "restart safety":
+                self.safety_mode = SAFETY_NORMAL
+                self.robot_mode = POWER_OFF
+                return "Restarting safety"
+            if lower.startswith("addtolog "):
+                return "Added log message"
+            if lower.startswith("popup "):
+                return "showing popup"
+            if lower.startswith("setuserrole "):
+                return "Setting user role: " + cmd[12:].strip()
+            if lower == "isprogramsaved":
+                return f"true {self.loaded_urp or '<unnamed>'}"
+            return f"could not understand: '{cmd}'"
+
+
+def _default(t: str) -> object:
+    if t in rp.VECTOR_LENGTHS:
+        return (0.0 if t.endswith("D") else 0,) * rp.VECTOR_LENGTHS[t]
+    return {"DOUBLE": 0.0, "BOOL": False}.get(t, 0)
+
+
+_DEFAULT_OUTPUTS: dict[str, object] = {name: _default(t) for name, t in rp.OUTPUT_TYPES.items()}
+
+
+def _lower_register(name: str) -> bool:
+    for prefix in ("input_int_register_", "input_double_register_"):
+        if name.startswith(prefix):
+            return int(name[len(prefix):]) < 24
+    return False
+
+
+def _take_program(buf: str) -> tuple[str | None, str]:
+    """Split one complete `def ...`/`sec ...` program (ending at a column-0 `end`) off `buf`."""
+    lines = buf.splitlines(keepends=True)
+    started = False
+    for i, line in enumerate(lines):
+        if not started:
+            if line.startswith(("def ", "sec ")):
+                started = True
+            continue
+        if line.rstrip("\r\n") == "end" and line.endswith("\n"):
+            return "".join(lines[:i + 1]), "".join(lines[i + 1:])
+    return None, buf
+
+
+class _GripperEmulator:
+    """The Robotiq URCap socket in front of the backend's gripper."""
+
+    def __init__(self, backend: Robot) -> None:
+        self.backend = backend
+        self._lock = threading.Lock()
+        self.vars = {"ACT": 0, "GTO": 0, "ATR": 0, "ADR": 0, "FOR": 0, "SPE": 0, "POS": 0,
+                     "STA": 0, "PRE": 0, "OBJ": 0, "FLT": 0}
+        self._activate_at: float | None = None
+        self._moving = False
+        self._last = 0.0
+        self._still = 0
+        self._requested = 0
+        self._command: tuple[float, float, float] | None = None
+        self.estopped = False
+
+    def apply(self) -> None:
+        """Hand a pending move to the backend (on the control thread: backends are not thread-safe)."""
+        with self._lock:
+            cmd, self._command = self._command, None
+        if cmd is not None:
+            self.backend.set_gripper(*cmd)
+
+    def step(self, gripper: float) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if self._activate_at is not None and now >= self._activate_at:
+                self.vars["STA"] = 3
+                self._activate_at = None
+            g = float(gripper)
+            self.vars["POS"] = round(min(1.0, max(0.0, g)) * 255)
+            if self._moving:
+                goal = self._requested / 255.0
+                if abs(g - goal) < 1.5 / 255:
+                    self.vars["OBJ"] = 3
+                    self._moving = False
+                elif abs(g - self._last) < 1e-6:
+                    self._still += 1
+                    if self._still > 10:  # stalled before the goal: fingers meet an object
+                        self.vars["OBJ"] = 2 if goal > g else 1
+                        self._moving = False
+                else:
+                    self._still = 0
+            self._last = g
+
+    def reply(self, line: str) -> bytes:
+        parts = line.split()
+        if not parts:
+            return b""
+        with self._lock:
+            if parts[0] == "GET" and len(parts) == 2:
+                name = parts[1]
+                if name not in self.vars:
+                    return f"{name} ?\n".encode()
+                if self.estopped:
+                    return f"{name} ?\n".encode()
+                return f"{name} {self.vars[name]}\n".encode()
+            if parts[0] == "SET" and len(parts) >= 3 and len(parts) % 2 == 1:
+                pairs = list(zip(parts[1::2], parts[2::2], strict=True))
+                try:
+                    values = {k: max(0, min(255, int(v))) for k, v in pairs}
+                except ValueError:
+                    return b"ack"
+                for k, v in values.items():
+                    if k in self.vars and k not in ("STA", "OBJ", "FLT", "PRE", "POS"):
+                        self.vars[k] = v
+                if "ACT" in values:
+                    if values["ACT"] == 0:
+                        self.vars["STA"] = 0
+                        self._activate_at = None
+                    elif self.vars["STA"] != 3:
+                        self.vars["STA"] = 1
+                        self._activate_at = time.monotonic() + 0.05
+                if "POS" in values:
+                    self._requested = values["POS"]
+                    self.vars["PRE"] = values["POS"]
+                if values.get("GTO") == 1 and self.vars["STA"] == 3:
+                    self.vars["OBJ"] = 0
+                    self._moving = True
+                    self._still = 0
+                    self._command = (self._requested / 255.0, self.vars["SPE"] / 255.0,
+                                     self.vars["FOR"] / 255.0)
+                return b"ack"
+        return b"ack"
+
+    def serve(self, sock: socket.socket) -> None:
+        f = sock.makefile("rb")
+        try:
+            for raw in f:
+                out = self.reply(raw.decode("ascii", "replace").strip())
+                if out:
+                    sock.sendall(out)
+        finally:
+            f.close()

@@ -1,0 +1,230 @@
+"""Motion streaming: low-rate TCP targets in, jerk-limited servo targets at the control rate out.
+
+One streamer serves the stand-in and the real arm. Targets (teleop at 30 Hz, a policy chunk at
+10 Hz) are clamped to a workspace box, then Ruckig's position interface runs every control cycle
+over four degrees of freedom (x, y, z, yaw about the base z axis; roll and pitch stay as they
+were at `reset`). Ruckig ignores position limits and its waypoints are a paid feature, so we
+stream single targets and keep the box ourselves: a target whose braking path would leave the
+box is pulled inwards until Ruckig's own trajectory extrema fit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from ruckig import InputParameter, OutputParameter, Result, Ruckig
+from sgdapp.drivers.interfaces import Action, Robot, RobotError, RobotState
+from sgdapp.drivers.transforms import yaw_rotation
+
+
+@dataclass(frozen=True)
+class WorkspaceBox:
+    """Axis-aligned box in the base frame (m) the TCP may never leave."""
+
+    lo: tuple[float, float, float] = (-0.75, -0.75, 0.02)
+    hi: tuple[float, float, float] = (0.75, 0.75, 0.9)
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("workspace box needs finite 3-vectors")
+        if np.any(lo >= hi):
+            raise ValueError("workspace box lo must be below hi on every axis")
+
+    def clamp(self, p: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(p, dtype=np.float64), self.lo, self.hi)
+
+    def contains(self, p: np.ndarray, tol: float = 1e-9) -> bool:
+        p = np.asarray(p, dtype=np.float64)
+        return bool(np.all(p >= np.asarray(self.lo) - tol) and np.all(p <= np.asarray(self.hi) + tol))
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Per-axis limits for x, y, z (m/s, m/s^2, m/s^3) and yaw (rad/s, rad/s^2, rad/s^3)."""
+
+    velocity: float = 0.25
+    acceleration: float = 1.0
+    jerk: float = 10.0
+    yaw_velocity: float = 1.0
+    yaw_acceleration: float = 4.0
+    yaw_jerk: float = 40.0
+
+    def __post_init__(self) -> None:
+        for name in ("velocity", "acceleration", "jerk", "yaw_velocity", "yaw_acceleration", "yaw_jerk"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number")
+
+    def vectors(self) -> tuple[list[float], list[float], list[float]]:
+        return ([self.velocity] * 3 + [self.yaw_velocity],
+                [self.acceleration] * 3 + [self.yaw_acceleration],
+                [self.jerk] * 3 + [self.yaw_jerk])
+
+
+@dataclass(frozen=True)
+class StreamerConfig:
+    period: float = 0.002
+    box: WorkspaceBox = field(default_factory=WorkspaceBox)
+    limits: MotionLimits = field(default_factory=MotionLimits)
+    max_delta: float = 0.05  # m: one action's delta is clipped to this length
+    box_iterations: int = 8
+
+
+class MotionStreamer:
+    """Call `set_target` at any rate and `step` once per control cycle."""
+
+    def __init__(self, config: StreamerConfig, tcp: np.ndarray) -> None:
+        self.config = config
+        self._otg = Ruckig(4, config.period)
+        self._inp = InputParameter(4)
+        self._out = OutputParameter(4)
+        v, a, j = config.limits.vectors()
+        self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk = v, a, j
+        self.reset(tcp)
+
+    def reset(self, tcp: np.ndarray) -> None:
+        """Start from rest at `tcp` (clamped into the box); its roll/pitch are kept from now on."""
+        T = np.asarray(tcp, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise RobotError("streamer start pose is not a finite 4x4 matrix")
+        yaw = tool_yaw(T)
+        self._R0 = yaw_rotation(-yaw) @ T[:3, :3]  # orientation with the yaw taken out
+        p = self.config.box.clamp(T[:3, 3])
+        self._pos = np.array([*p, yaw])
+        self._vel = np.zeros(4)
+        self._acc = np.zeros(4)
+        self._target = self._pos.copy()
+        self._inp.current_position = self._pos.tolist()
+        self._inp.current_velocity = [0.0] * 4
+        self._inp.current_acceleration = [0.0] * 4
+        self._inp.target_position = self._target.tolist()
+        self._finished = True
+
+    # -- targets -------------------------------------------------------------------------------
+
+    def set_target(self, xyz: np.ndarray, yaw: float | None = None) -> np.ndarray:
+        """Set the goal (clamped into the box); returns the goal actually used (x, y, z, yaw)."""
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(xyz)) or (yaw is not None and not math.isfinite(yaw)):
+            raise RobotError("motion target is not finite")
+        goal_yaw = self._target[3] if yaw is None else _unwrap(float(yaw), self._pos[3])
+        self._target = np.array([*self.config.box.clamp(xyz), goal_yaw])
+        self._finished = False
+        return self._target.copy()
+
+    @property
+    def target(self) -> np.ndarray:
+        return self._target.copy()
+
+    @property
+    def position(self) -> np.ndarray:
+        """Current (x, y, z, yaw) of the stream."""
+        return self._pos.copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self._vel.copy()
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        return self._acc.copy()
+
+    @property
+    def finished(self) -> bool:
+        return self._finished
+
+    # -- the per-cycle update ------------------------------------------------------------------
+
+    def step(self) -> np.ndarray:
+        """Advance one control cycle; returns the TCP servo target (4x4)."""
+        if not self._finished:
+            self._plan()
+            self._out.pass_to_input(self._inp)
+            self._pos = np.array(self._out.new_position)
+            self._vel = np.array(self._out.new_velocity)
+            self._acc = np.array(self._out.new_acceleration)
+            # Numerical guard only: planning keeps the trajectory inside the box.
+            self._pos[:3] = self.config.box.clamp(self._pos[:3])
+        return self.pose()
+
+    def _plan(self) -> None:
+        box = self.config.box
+        lo, hi = np.asarray(box.lo), np.asarray(box.hi)
+        goal = self._target.copy()
+        for _ in range(max(1, self.config.box_iterations)):
+            self._inp.target_position = goal.tolist()
+            result = self._otg.update(self._inp, self._out)
+            if result not in (Result.Working, Result.Finished):
+                raise RobotError(f"Ruckig failed: {result}")
+            ext = self._out.trajectory.position_extrema
+            over = np.array([max(0.0, ext[i].max - hi[i]) for i in range(3)])
+            under = np.array([max(0.0, lo[i] - ext[i].min) for i in range(3)])
+            if not (np.any(over > 1e-9) or np.any(under > 1e-9)):
+                break
+            goal[:3] = np.clip(goal[:3] - over + under, lo, hi)
+        self._finished = result == Result.Finished and np.allclose(goal, self._target)
+
+    def pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = yaw_rotation(self._pos[3]) @ self._R0
+        T[:3, 3] = self._pos[:3]
+        return T
+
+
+def tool_yaw(T: np.ndarray) -> float:
+    """Yaw of the tool about the base z axis, from the tool x axis projected on the base xy plane."""
+    x = np.asarray(T)[:3, 0]
+    if math.hypot(x[0], x[1]) < 1e-6:  # x axis vertical: fall back to the y axis
+        y = np.asarray(T)[:3, 1]
+        return math.atan2(y[1], y[0]) - math.pi / 2
+    return math.atan2(x[1], x[0])
+
+
+def _unwrap(angle: float, near: float) -> float:
+    return near + (angle - near + math.pi) % (2 * math.pi) - math.pi
+
+
+def actions_to_targets(start: np.ndarray, actions: Sequence[Action], config: StreamerConfig,
+                       yaw0: float = 0.0) -> np.ndarray:
+    """Turn a chunk of relative actions into absolute (x, y, z, yaw) targets.
+
+    Deltas accumulate from `start` (xyz) in the base frame; each delta is clipped to
+    `max_delta` and each target clamped into the box, so a wild policy output cannot ask for a
+    far jump. Returns an (N, 4) array.
+    """
+    p = config.box.clamp(np.asarray(start, dtype=np.float64).reshape(3))
+    yaw = float(yaw0)
+    out = np.empty((len(actions), 4))
+    for i, a in enumerate(actions):
+        d = np.asarray(a.delta_xyz, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(d)) or not math.isfinite(a.delta_yaw):
+            raise RobotError(f"action {i} is not finite")
+        n = float(np.linalg.norm(d))
+        if n > config.max_delta:
+            d *= config.max_delta / n
+        p = config.box.clamp(p + d)
+        yaw += float(a.delta_yaw)
+        out[i] = [*p, yaw]
+    return out
+
+
+def stream_chunk(robot: Robot, streamer: MotionStreamer, actions: Sequence[Action],
+                 step_duration: float = 0.1) -> RobotState:
+    """Execute a policy chunk: one target per action, `step_duration` seconds each.
+
+    The gripper command of each action is sent when its step starts. Returns the last state.
+    """
+    targets = actions_to_targets(streamer.target[:3], actions, streamer.config, streamer.target[3])
+    cycles = max(1, round(step_duration / streamer.config.period))
+    state = robot.state()
+    for action, goal in zip(actions, targets, strict=True):
+        streamer.set_target(goal[:3], goal[3])
+        robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
+        for _ in range(cycles):
+            robot.servo_tcp(streamer.step())
+            state = robot.sync()
+    return state

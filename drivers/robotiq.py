@@ -1,0 +1,175 @@
+"""Robotiq 2F-85 client over the URCap's socket (TCP 63352).
+
+Positions, speeds and forces are [0, 1] at the API (0 open / 1 closed, like `RobotState`) and
+0..255 on the wire. Every value is clamped and converted to an int before it is formatted, so
+only `SET`/`GET` lines with known variable names and integers are ever sent.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from enum import IntEnum
+
+from sgdapp.drivers.interfaces import RobotError
+
+VARIABLES = frozenset({"ACT", "GTO", "ATR", "ADR", "FOR", "SPE", "POS", "STA", "PRE", "OBJ", "FLT"})
+
+
+class GripperError(RobotError):
+    """The gripper socket failed, or the gripper did not activate or move."""
+
+
+class ObjectStatus(IntEnum):
+    MOVING = 0
+    CONTACT_OPENING = 1
+    CONTACT_CLOSING = 2
+    AT_DESTINATION = 3
+
+
+@dataclass(frozen=True)
+class RobotiqConfig:
+    host: str = "127.0.0.1"
+    port: int = 63352
+    timeout: float = 2.0
+    activation_timeout: float = 5.0
+
+
+def to_byte(value: float) -> int:
+    """[0, 1] to 0..255 (NaN is refused, not guessed)."""
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError("gripper values must be finite")
+    return round(min(1.0, max(0.0, v)) * 255)
+
+
+def from_byte(value: int) -> float:
+    return min(255, max(0, int(value))) / 255.0
+
+
+class RobotiqGripper:
+    def __init__(self, config: RobotiqConfig = RobotiqConfig()) -> None:
+        self.config = config
+        self._sock: socket.socket | None = None
+        self._lock = threading.Lock()
+        self._buf = b""
+
+    def connect(self) -> None:
+        cfg = self.config
+        try:
+            self._sock = socket.create_connection((cfg.host, cfg.port), timeout=cfg.timeout)
+        except ConnectionRefusedError as exc:
+            raise GripperError(f"gripper socket {cfg.host}:{cfg.port} refused the connection "
+                               "(is the Robotiq URCap installed?)") from exc
+        except OSError as exc:
+            raise GripperError(f"cannot reach gripper at {cfg.host}:{cfg.port}: {exc}") from exc
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> RobotiqGripper:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- wire ----------------------------------------------------------------------------------
+
+    def _recv(self, until: bytes | None, exact: bytes | None = None) -> bytes:
+        assert self._sock is not None
+        while True:
+            if exact is not None and self._buf.startswith(exact):
+                self._buf = self._buf[len(exact):]
+                return exact
+            if until is not None and until in self._buf:
+                line, self._buf = self._buf.split(until, 1)
+                return line
+            if exact is not None and len(self._buf) >= len(exact):
+                raise GripperError(f"unexpected gripper reply {self._buf!r}")
+            try:
+                data = self._sock.recv(1024)
+            except OSError as exc:
+                raise GripperError(f"gripper connection failed: {exc}") from exc
+            if not data:
+                raise GripperError("gripper closed the connection")
+            self._buf += data
+
+    def set(self, **values: int) -> None:
+        """`SET VAR n ...`; answers exactly `ack`."""
+        parts = []
+        for name, v in values.items():
+            if name not in VARIABLES:
+                raise ValueError(f"unknown gripper variable {name}")
+            iv = int(v)
+            if not 0 <= iv <= 255:
+                raise ValueError(f"{name}={v} outside 0..255")
+            parts.append(f"{name} {iv}")
+        with self._lock:
+            if self._sock is None:
+                self.connect()
+            assert self._sock is not None
+            self._sock.sendall(("SET " + " ".join(parts) + "\n").encode("ascii"))
+            self._recv(None, exact=b"ack")
+
+    def get(self, name: str) -> int:
+        """`GET VAR` -> `VAR n`."""
+        if name not in VARIABLES:
+            raise ValueError(f"unknown gripper variable {name}")
+        with self._lock:
+            if self._sock is None:
+                self.connect()
+            assert self._sock is not None
+            self._sock.sendall(f"GET {name}\n".encode("ascii"))
+            line = self._recv(b"\n").decode("ascii", "replace").strip()
+        parts = line.split()
+        if len(parts) != 2 or parts[0] != name:
+            raise GripperError(f"unexpected gripper reply {line!r}")
+        if parts[1] == "?":
+            raise GripperError("gripper unavailable (emergency stop?)")
+        try:
+            return int(parts[1])
+        except ValueError as exc:
+            raise GripperError(f"unexpected gripper reply {line!r}") from exc
+
+    # -- high level ----------------------------------------------------------------------------
+
+    def activate(self) -> None:
+        """Reset and activate; returns once the gripper reports STA 3."""
+        if self.get("STA") == 3:
+            return
+        self.set(ACT=0)
+        self.set(ACT=1)
+        deadline = time.monotonic() + self.config.activation_timeout
+        while self.get("STA") != 3:
+            if time.monotonic() > deadline:
+                raise GripperError("gripper did not activate (STA never reached 3)")
+            time.sleep(0.01)
+
+    def move(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
+        """Start a move; position 0 open .. 1 closed. Does not wait."""
+        self.set(POS=to_byte(position), SPE=to_byte(speed), FOR=to_byte(force), GTO=1)
+
+    def position(self) -> float:
+        return from_byte(self.get("POS"))
+
+    def object_status(self) -> ObjectStatus:
+        return ObjectStatus(self.get("OBJ"))
+
+    def wait(self, timeout: float = 3.0) -> ObjectStatus:
+        """Block until the move ends (destination or contact)."""
+        deadline = time.monotonic() + timeout
+        time.sleep(0.02)  # let the requested position register before polling
+        while True:
+            status = self.object_status()
+            if status != ObjectStatus.MOVING:
+                return status
+            if time.monotonic() > deadline:
+                raise GripperError(f"gripper move did not finish within {timeout} s")
+            time.sleep(0.01)

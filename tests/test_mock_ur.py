@@ -1,0 +1,208 @@
+"""The mock controller over real sockets: RTDE streaming, modes, faults, third-party clients."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from sgdapp.drivers import rtde_protocol as rp
+from sgdapp.drivers.mock_backend import KinematicArm
+from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.rtde_client import RTDEClient, RTDEConfig, RTDEConnectionError, RTDEError
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def mock() -> MockURController:
+    m = MockURController(KinematicArm(), MockConfig(ports=MockPorts.ephemeral())).start()
+    yield m
+    m.close()
+
+
+def _client(m: MockURController, **kw: object) -> RTDEClient:
+    c = RTDEClient(RTDEConfig(port=m.ports.rtde, **kw))  # type: ignore[arg-type]
+    c.connect()
+    return c
+
+
+def test_stream_rate_and_state(mock: MockURController) -> None:
+    c = _client(mock)
+    try:
+        assert c.controller_version[:2] == (5, 11)
+        assert c.frequency == 500.0
+        c.start()
+        n0, t0 = c.packets_received, time.monotonic()
+        time.sleep(0.5)
+        rate = (c.packets_received - n0) / (time.monotonic() - t0)
+        assert rate > 250  # 500 Hz nominal; loose for a loaded 2-core CI machine
+        st = c.latest()
+        np.testing.assert_allclose(st.actual_q, mock.robot_state().q, atol=1e-12)
+        assert st.robot_mode == 3  # POWER_OFF at start, as a real controller after boot
+        assert st.safety_mode == 1
+        assert st.runtime_state == 1
+    finally:
+        c.close()
+
+
+def test_cb3_version_gives_125_hz() -> None:
+    m = MockURController(KinematicArm(), MockConfig(ports=MockPorts.ephemeral(), version=(3, 15, 7, 0))).start()
+    try:
+        c = _client(m)
+        assert c.frequency == 125.0
+        c.start()
+        n0 = c.packets_received
+        time.sleep(0.4)
+        assert 20 < c.packets_received - n0 < 80
+        c.close()
+    finally:
+        m.close()
+
+
+def test_unknown_output_and_held_inputs(mock: MockURController) -> None:
+    c1 = _client(mock)
+    c2 = _client(mock)
+    try:
+        c1.setup_inputs(["input_int_register_30"])
+        with pytest.raises(RTDEError, match="in use"):
+            c2.setup_inputs(["input_int_register_30"])
+        with pytest.raises(RTDEError):
+            c2.setup_inputs(["no_such_register"])
+        # the same field may appear in another recipe of the same connection
+        c1.setup_inputs(["input_int_register_30", "input_double_register_30"])
+    finally:
+        c1.close()
+        c2.close()
+    bad = RTDEClient(RTDEConfig(port=mock.ports.rtde, extra_outputs=("not_a_field",)))
+    with pytest.raises(RTDEError, match="rejected output recipe"):
+        bad.connect()
+
+
+def test_modes_follow_dashboard(mock: MockURController) -> None:
+    assert mock.dashboard_reply("robotmode") == "Robotmode: POWER_OFF"
+    assert mock.dashboard_reply("power on") == "Powering on"
+    time.sleep(0.15)
+    assert mock.dashboard_reply("robotmode") == "Robotmode: IDLE"
+    assert mock.dashboard_reply("brake release") == "Brake releasing"
+    time.sleep(0.15)
+    assert mock.dashboard_reply("robotmode") == "Robotmode: RUNNING"
+    mock.config.protective_unlock_delay = 0.2
+    mock.trigger_protective_stop()
+    assert mock.dashboard_reply("safetymode") == "Safetymode: PROTECTIVE_STOP"
+    assert mock.dashboard_reply("unlock protective stop").startswith("Cannot unlock")
+    time.sleep(0.25)
+    assert mock.dashboard_reply("unlock protective stop") == "Protective stop releasing"
+    assert mock.dashboard_reply("safetymode") == "Safetymode: NORMAL"
+    assert mock.dashboard_reply("power off") == "Powering off"
+    assert mock.dashboard_reply("robotmode") == "Robotmode: POWER_OFF"
+    assert mock.dashboard_reply("frobnicate") == "could not understand: 'frobnicate'"
+
+
+def test_stalled_stream_and_dropped_connection(mock: MockURController) -> None:
+    c = _client(mock, stream_timeout=0.3)
+    c.start()
+    mock.faults.stalled = True
+    with pytest.raises(RTDEConnectionError, match=r"stall|no data|lost"):
+        for _ in range(10):
+            c.wait_for_update(timeout=0.5)
+    c.close()
+    mock.faults.stalled = False
+    c = _client(mock)
+    c.start()
+    mock.drop_connections()
+    with pytest.raises(RTDEConnectionError):
+        for _ in range(100):
+            c.wait_for_update(timeout=0.5)
+    c.reconnect()  # backoff and re-negotiation
+    assert c.wait_for_update().robot_mode == 3
+    c.close()
+
+
+def test_added_latency_delays_state(mock: MockURController) -> None:
+    c = _client(mock)
+    c.start()
+    try:
+        mock.faults.latency = 0.2
+        time.sleep(0.3)
+        ts = c.wait_for_update().timestamp
+        now = time.monotonic() - mock._t0
+        assert 0.15 < now - ts < 0.4
+    finally:
+        mock.faults.latency = 0.0
+        c.close()
+
+
+def test_slow_reader_gets_skipped_not_queued(mock: MockURController) -> None:
+    with socket.create_connection(("127.0.0.1", mock.ports.rtde), timeout=2) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        parser = rp.PacketParser()
+
+        def request(pkt: bytes) -> rp.Packet:
+            s.sendall(pkt)
+            while True:
+                got = parser.feed(s.recv(65536))
+                if got:
+                    return got[0]
+
+        assert request(rp.pack_version_request()).payload == b"\x01"
+        request(rp.pack_setup_outputs(500.0, ["timestamp"] + [n for n, t in rp.OUTPUT_TYPES.items()
+                                                                 if t == "VECTOR6D"]))
+        request(rp.pack_packet(rp.CONTROL_PACKAGE_START))
+        time.sleep(1.0)  # do not read: the controller must skip, not queue a backlog
+        conn = next(iter(mock._rtde_conns.values()))
+        assert conn.skipped > 0
+
+
+UR_RTDE_CLIENT = r"""
+import json, sys, time, rtde_receive, dashboard_client
+d = dashboard_client.DashboardClient("127.0.0.1", int(sys.argv[1]))
+d.connect()
+out = {"robotmode": d.robotmode(), "safetymode": d.safetymode(), "remote": d.isInRemoteControl(),
+       "version": d.polyscopeVersion(), "running": d.running()}
+r = rtde_receive.RTDEReceiveInterface("127.0.0.1")
+time.sleep(0.3)
+out.update(q=r.getActualQ(), robot_mode=r.getRobotMode(), safety_mode=r.getSafetyMode(),
+           connected=r.isConnected(), tcp=r.getActualTCPPose())
+r.disconnect()
+d.disconnect()
+print(json.dumps(out))
+"""
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def test_ur_rtde_package_reads_our_mock() -> None:
+    pytest.importorskip("rtde_receive")
+    pytest.importorskip("dashboard_client")
+    # ur-rtde's RTDEReceiveInterface has no port argument: it always dials 30004.
+    if not _port_free(30004):
+        pytest.skip("port 30004 is busy; ur-rtde's RTDEReceiveInterface cannot use another port")
+    arm = KinematicArm()
+    m = MockURController(arm, MockConfig(ports=MockPorts(30004, 0, 0, 0, 0, 0), powered=True)).start()
+    try:
+        # ur-rtde holds the GIL while it connects, so it must run in another process.
+        proc = subprocess.run([sys.executable, "-c", UR_RTDE_CLIENT, str(m.ports.dashboard)],
+                              capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 0, proc.stderr
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+        np.testing.assert_allclose(out["q"], m.robot_state().q, atol=1e-12)
+        np.testing.assert_allclose(out["tcp"][:3], m.robot_state().tcp[:3, 3], atol=1e-9)
+        assert out["robot_mode"] == 7 and out["safety_mode"] == 1 and out["connected"]
+        assert out["robotmode"] == "Robotmode: RUNNING"
+        assert out["safetymode"] == "Safetymode: NORMAL"
+        assert out["remote"] is True and out["running"] is False
+    finally:
+        m.close()
