@@ -15,20 +15,37 @@ def rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 
 
-def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) by Shepperd's method: well conditioned at every angle, including near pi."""
     R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos))
-    if theta < 1e-9:
-        return np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
-    if np.pi - theta < 1e-6:
-        # Near pi the antisymmetric part vanishes: take the axis from the symmetric part.
-        B = (R + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(B)))
-        axis = B[:, i] / np.sqrt(max(B[i, i], 1e-300))
-        return axis / np.linalg.norm(axis) * theta
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return w / (2.0 * np.sin(theta)) * theta
+    tr = np.trace(R)
+    diag = [tr, R[0, 0], R[1, 1], R[2, 2]]
+    k = int(np.argmax(diag))
+    if k == 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif k == 1:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif k == 2:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    q = matrix_to_quaternion(R)
+    if q[0] < 0:
+        q = -q
+    v = q[1:]
+    n = float(np.linalg.norm(v))
+    if n < 1e-15:
+        return np.zeros(3)
+    return v / n * (2.0 * np.arctan2(n, q[0]))
 
 
 def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
