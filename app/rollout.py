@@ -32,6 +32,35 @@ class ChunkPolicy(Protocol):
     def act(self, history: list[Observation]) -> list[Action]: ...
 
 
+def observation_arrays(obs: Observation) -> dict[str, np.ndarray | None]:
+    """The arrays sgdapp.policy takes for one step."""
+    return {"depth": obs.depth, "labels": obs.labels, "K": obs.K, "T_base_camera": obs.T_base_camera, "h": obs.h}
+
+
+class PolicyAdapter:
+    """Wraps `sgdapp.policy.inference.Policy` (arrays in, arrays out) as a `ChunkPolicy`."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+        self.n_obs_steps = int(policy.cfg.n_obs_steps)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, history: list[Observation]) -> list[Action]:
+        chunk = np.asarray(self.policy.act([observation_arrays(o) for o in history]), dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[1] < 4 or not np.all(np.isfinite(chunk)):
+            raise ValueError(f"policy chunk has shape {chunk.shape} or is not finite")
+        return [Action(row[:3].copy(), float(row[3]), float(row[4]) if len(row) > 4 else 0.0, "policy")
+                for row in chunk]
+
+
+def load_policy(checkpoint: str, device: str = "auto", seed: int = 0) -> PolicyAdapter:
+    from sgdapp.policy.inference import Policy
+
+    return PolicyAdapter(Policy.from_checkpoint(checkpoint, device=device, seed=seed))
+
+
 class Labeler(Protocol):
     """Label images for the loop: `first` on the episode's first frame, `next` afterwards."""
 
@@ -142,9 +171,12 @@ def run_episode(robot: Robot, camera: Camera, policy: ChunkPolicy, labeler: Labe
                 success_at = step + 1
             if success_at is not None and result.steps >= success_at + config.extra_steps:
                 break
-    except (RobotError, ValueError, FloatingPointError) as exc:
+    except Exception as exc:  # every fault ends the episode with the arm stopped, the reason kept
         result.error = f"{type(exc).__name__}: {exc}"
         robot.stop()
+    except BaseException:  # Ctrl-C and friends: stop the arm, then let it propagate
+        robot.stop()
+        raise
     result.steps_to_success = success_at
     result.success = success_at is not None and (success is None or success())
     return result

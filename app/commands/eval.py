@@ -1,0 +1,99 @@
+"""`sgdapp eval`: closed-loop rollouts of a checkpoint in the stand-in."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sgdapp.app.errors import CliError
+
+
+def _offset(text: str) -> tuple[float, ...]:
+    from sgdapp.sim.camera import parse_offset
+
+    try:
+        return parse_offset(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a checkpoint with closed-loop rollouts in the stand-in",
+                       description="Roll a policy out on fresh evaluation seeds (never demo seeds) through the "
+                                   "deployment path (chunk, TCP targets, workspace clamp, Ruckig, servo).")
+    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint folder written by sgdapp train")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--region-scale", type=_positive, default=1.0, help="object start region area scale k")
+    p.add_argument("--camera-offset", type=_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
+                   help="metres and degrees; rotations turn about the camera's look-at point")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (selects a disjoint set of scenes)")
+    p.add_argument("--masks", choices=["oracle", "click"], default="oracle",
+                   help="labels from the renderer (oracle) or the click segmenter + tracker")
+    p.add_argument("--record", type=Path, default=None, help="also log every rollout as an MCAP episode here")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--out", type=Path, default=None, help="write the JSON report to this file too")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sgdapp.sim.camera import GL_HELP, ensure_gl_backend
+
+    ensure_gl_backend()
+    try:
+        from sgdapp.app.evaluation import EvalSettings, evaluate, save_report
+        from sgdapp.app.rollout import load_policy
+        from sgdapp.sim.tasks import TASKS
+    except (ImportError, RuntimeError) as exc:
+        raise CliError(f"{GL_HELP} ({exc})") from None
+    from sgdapp.policy.errors import PolicyError
+
+    if args.task not in TASKS:
+        raise CliError(f"unknown task {args.task!r}; known tasks: {', '.join(TASKS)}")
+    if args.episodes < 1:
+        raise CliError("--episodes must be at least 1")
+    if not args.ckpt.is_dir():
+        raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+    try:
+        policy = load_policy(str(args.ckpt), device=args.device)
+    except PolicyError as exc:
+        raise CliError(f"cannot load checkpoint {args.ckpt}: {exc}") from None
+    settings = EvalSettings(task=args.task, episodes=args.episodes, seed=args.seed, region_scale=args.region_scale,
+                            camera_offset=args.camera_offset, masks=args.masks)
+    hooks = {}
+    if args.record is not None:
+        from sgdapp.app.eval_logging import EpisodeLogger
+
+        logger = EpisodeLogger(args.record, task=args.task, checkpoint=str(args.ckpt))
+        hooks = logger.hooks()
+
+    def progress(rep) -> None:
+        if not args.json:
+            state = "success" if rep.success else ("FAIL: " + rep.error if rep.error else "fail")
+            print(f"seed {rep.seed}: {state} ({rep.steps} steps)", flush=True)
+
+    report = evaluate(policy, settings,
+                      checkpoint=str(args.ckpt), on_episode=progress, **hooks)
+    if args.out is not None:
+        save_report(report, args.out)
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(f"{report.task}: {report.successes}/{report.episodes} = {100 * report.success_rate:.1f}% "
+              f"(95% CI {100 * report.ci95_low:.1f}-{100 * report.ci95_high:.1f}), k={report.region_scale}, "
+              f"camera offset {report.camera_offset}, {report.wall_s:.0f} s")
+        if args.record is not None:
+            print(f"episodes logged in {args.record}")
+    return 0

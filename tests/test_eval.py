@@ -1,0 +1,118 @@
+"""Evaluation harness and the closed loop shared with deployment."""
+
+import numpy as np
+import pytest
+from sgdapp.app.evaluation import EvalSettings, evaluate, wilson_interval
+from sgdapp.app.rollout import OracleLabeler, RolloutConfig, run_episode
+from sgdapp.app.seeds import EVAL_SEED_BASE, check_disjoint, eval_seeds, is_demo_seed
+from sgdapp.drivers.interfaces import Action
+from sgdapp.sim.env import SimConfig, SimEnv
+from sgdapp.sim.experts import make_expert
+
+
+@pytest.mark.parametrize("k, n, lo, hi", [
+    (5, 10, 0.2366, 0.7634),
+    (0, 50, 0.0, 0.0713),
+    (20, 20, 0.8389, 1.0),
+    (45, 50, 0.7864, 0.9565),
+])
+def test_wilson_interval_on_known_values(k, n, lo, hi):
+    a, b = wilson_interval(k, n)
+    assert a == pytest.approx(lo, abs=5e-4) and b == pytest.approx(hi, abs=5e-4)
+
+
+def test_wilson_rejects_nonsense():
+    with pytest.raises(ValueError):
+        wilson_interval(1, 0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_eval_seeds_never_overlap_demo_seeds_or_each_other():
+    a, b = eval_seeds(0, 500), eval_seeds(1, 500)
+    assert not set(a) & set(b)
+    assert all(not is_demo_seed(s) for s in a + b)
+    assert min(a) >= EVAL_SEED_BASE
+    check_disjoint(list(range(10)), a)
+    with pytest.raises(ValueError):
+        check_disjoint([a[3]], a)
+
+
+class ZeroPolicy:
+    """Always asks for no motion and an open gripper."""
+
+    n_obs_steps = 2
+
+    def reset(self):
+        pass
+
+    def act(self, history):
+        assert len(history) == 2  # padded at the start of the episode
+        return [Action(np.zeros(3), 0.0) for _ in range(3)]
+
+
+class ExpertAsPolicy:
+    """The scripted expert, fed through the deployment path one action at a time."""
+
+    n_obs_steps = 1
+
+    def __init__(self):
+        self.env = None
+
+    def reset(self):
+        self.expert = make_expert(self.env)
+
+    def act(self, history):
+        return [self.expert.act(history[-1])]
+
+
+def test_a_policy_that_never_moves_scores_zero():
+    report = evaluate(ZeroPolicy(), EvalSettings(task="push", episodes=2, width=96, height=72))
+    assert report.successes == 0 and report.success_rate == 0.0
+    assert {"task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high"} <= set(report.to_dict())
+    assert all(r["steps"] == 200 for r in report.per_episode)  # ran to the time limit
+
+
+def test_expert_actions_through_ruckig_and_servo_still_succeed():
+    """The deploy path (chunk -> targets -> clamp -> Ruckig -> servo) reproduces the demos' motion."""
+    policy = ExpertAsPolicy()
+
+    def started(_seed, env):
+        policy.env = env
+
+    report = evaluate(policy, EvalSettings(task="pick-place", episodes=3, width=96, height=72),
+                      episode_started=started)
+    assert report.successes == 3, report.per_episode
+    assert all(r["steps_to_success"] for r in report.per_episode)
+
+
+def test_a_nan_from_the_policy_stops_the_arm_and_fails_the_episode():
+    env = SimEnv("push", SimConfig(width=96, height=72))
+    env.reset(EVAL_SEED_BASE)
+
+    class NaNPolicy(ZeroPolicy):
+        def act(self, history):
+            return [Action(np.array([np.nan, 0, 0]), 0.0)]
+
+    q0 = env.robot.state().q
+    res = run_episode(env.robot, env.camera, NaNPolicy(), OracleLabeler(), RolloutConfig(max_steps=5),
+                      success=env.success)
+    assert not res.success and "finite" in res.error
+    for _ in range(50):
+        env.robot.sync()
+    assert np.abs(env.robot.state().q - q0).max() < 1e-3  # nothing moved
+    env.close()
+
+
+def test_workspace_clamp_keeps_a_wild_policy_inside_the_box():
+    env = SimEnv("push", SimConfig(width=96, height=72))
+    env.reset(EVAL_SEED_BASE + 1)
+
+    class DownPolicy(ZeroPolicy):
+        def act(self, history):
+            return [Action(np.array([0.0, 0.0, -0.05]), 1.0) for _ in range(3)]  # straight into the table
+
+    cfg = RolloutConfig(max_steps=30)
+    run_episode(env.robot, env.camera, DownPolicy(), OracleLabeler(), cfg, success=None)
+    assert env.robot.state().tcp[2, 3] >= cfg.streamer.box.lo[2] - 0.003
+    env.close()
