@@ -204,7 +204,7 @@ class Dataset:
                 problems.append(Problem(e.file, f"sha256 {digest[:12]}... differs from the index's "
                                                 f"{e.sha256[:12]}...", e.id))
             try:
-                with EpisodeReader(e.path) as ep:
+                with EpisodeReader(e.path, verify_crc=True) as ep:
                     if len(ep) != e.frames:
                         problems.append(Problem(e.file, f"has {len(ep)} frames, the index says {e.frames}", e.id))
                     for i in range(len(ep)):

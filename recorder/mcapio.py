@@ -93,7 +93,9 @@ def _small_record(cls, body: bytes):
 class McapFile:
     """An open MCAP file: the scan plus payload access with a small decompressed-chunk cache."""
 
-    def __init__(self, path: str | Path, cache_chunks: int = 4) -> None:
+    def __init__(self, path: str | Path, cache_bytes: int = 256 << 20, verify_crc: bool | None = None) -> None:
+        """verify_crc: check each chunk's CRC; by default only for files without a footer
+        (crash-cut ones), where a torn chunk must not be mistaken for a good one."""
         self.path = Path(path)
         try:
             self._fh = open(self.path, "rb")  # noqa: SIM115 - held open for the mmap; closed in close()
@@ -102,7 +104,11 @@ class McapFile:
         size = self.path.stat().st_size
         self._mm = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
         self._cache: OrderedDict[int, bytes] = OrderedDict()
-        self._cache_chunks = cache_chunks
+        self._cache_bytes = cache_bytes
+        self._cached = 0
+        if verify_crc is None:
+            verify_crc = not (size >= 2 * len(MAGIC) and self._mm[-len(MAGIC):] == MAGIC)
+        self._verify_crc = verify_crc
         try:
             self.scan = self._scan()
         except BaseException:
@@ -118,10 +124,16 @@ class McapFile:
         c = self.scan.chunks[index]
         data = _decompress(self._mm[c.data_start:c.data_start + c.data_len], c.compression,
                            c.uncompressed_size)
-        self._cache[index] = data
-        while len(self._cache) > self._cache_chunks:
-            self._cache.popitem(last=False)
+        self._remember(index, data)
         return data
+
+    def _remember(self, index: int, data: bytes) -> None:
+        """Keep decompressed chunks up to cache_bytes (a whole 10 Hz demo fits), oldest out first."""
+        self._cache[index] = data
+        self._cached += len(data)
+        while self._cached > self._cache_bytes and len(self._cache) > 1:
+            _, old = self._cache.popitem(last=False)
+            self._cached -= len(old)
 
     def payload(self, ref: MessageRef) -> bytes:
         if ref.chunk < 0:
@@ -213,7 +225,7 @@ class McapFile:
         data = _decompress(mm[p:p + rlen], compression, usize)
         if len(data) != usize:
             raise McapFormatError(f"chunk decompressed to {len(data)} bytes, expected {usize}")
-        if crc and zlib.crc32(data) != crc:
+        if self._verify_crc and crc and zlib.crc32(data) != crc:
             raise McapFormatError("chunk CRC mismatch")
         index = len(s.chunks)
         refs: list[MessageRef] = []
@@ -238,6 +250,4 @@ class McapFile:
         # Only a fully verified chunk is added, so a cut chunk contributes nothing half-read.
         s.chunks.append(ref)
         s.messages.extend(refs)
-        self._cache[index] = data
-        while len(self._cache) > self._cache_chunks:
-            self._cache.popitem(last=False)
+        self._remember(index, data)

@@ -72,10 +72,11 @@ def _json_value(text: str) -> Any:
 class EpisodeReader:
     """Random access to one episode file (complete or crash-cut)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, verify_crc: bool | None = None) -> None:
+        """verify_crc: check chunk CRCs (default: only for files without a footer)."""
         self.path = Path(path)
         try:
-            self._file = McapFile(self.path)
+            self._file = McapFile(self.path, verify_crc=verify_crc)
         except McapFormatError as exc:
             raise EpisodeError(str(exc)) from exc
         try:

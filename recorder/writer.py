@@ -54,6 +54,7 @@ class WriterConfig:
     chunk_bytes: int = 8 << 20  # and whenever a chunk grows past this
     compression: str = "zstd"  # "zstd", "lz4" or "none"
     fsync: bool = True  # fsync on each flush: survives power loss, not just a killed process
+    block_when_full: bool = False  # offline conversion: wait for the writer instead of dropping
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,10 @@ class EpisodeWriter:
             self._first_t = t
         self._last_t = t
         try:
-            self._q.put_nowait(item)
+            if self.config.block_when_full:
+                self._q.put(item)
+            else:
+                self._q.put_nowait(item)
         except queue.Full:
             self._dropped += 1
             if self._dropped == 1 or self._dropped % 50 == 0:

@@ -1,0 +1,151 @@
+"""Recorder benchmark: real-time RGB-D recording (drops, writer CPU, size) and training decode rate.
+
+    python benchmarks/recorder.py                 # 640x480 @ 30 Hz for 60 s, then decode rates
+    python benchmarks/recorder.py --seconds 10    # quicker
+
+The stand-in renders 640x480 at about 40 ms a frame on a 2-core CPU, slower than 30 Hz, so the
+source is a pool of frames the stand-in rendered beforehand while its scripted expert worked,
+replayed at exactly `--fps` in real time with fresh timestamps. What is measured is the
+recorder's cost: the control-loop side of `write()`, the writer thread's CPU per frame, frames
+dropped by the bounded queue, and the file size per minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+from sgdapp.recorder.reader import EpisodeReader
+from sgdapp.recorder.writer import EpisodeInfo, EpisodeWriter, WriterConfig
+
+
+def sim_pool(task: str, width: int, height: int, n: int, seed: int = 0):
+    """n observations (and the expert's actions) rendered by the stand-in."""
+    from sgdapp.sim.env import SimConfig, SimEnv
+    from sgdapp.sim.experts import make_expert
+
+    env = SimEnv(task, SimConfig(width=width, height=height))
+    obs = env.reset(seed)
+    expert = make_expert(env)
+    pool = []
+    while len(pool) < n:
+        a = expert.act(obs)
+        pool.append((obs, a))
+        obs = env.step(a)
+        if env.done or env.success():
+            obs = env.reset(seed + len(pool))
+            expert = make_expert(env)
+    return env.camera_info, pool
+
+
+def record_realtime(path: Path, camera, pool, fps: float, seconds: float, config: WriterConfig) -> dict:
+    info = EpisodeInfo(task="benchmark", robot="sim", camera=camera, teleop="expert")
+    n = round(fps * seconds)
+    period = 1.0 / fps
+    write_s = []
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    w = EpisodeWriter(path, info, config)
+    start = time.perf_counter()
+    late = 0
+    for k in range(n):
+        due = start + k * period
+        now = time.perf_counter()
+        if due > now:
+            time.sleep(due - now)
+        elif now - due > period:
+            late += 1
+        obs, act = pool[k % len(pool)]
+        obs = replace(obs, t=k * period)
+        c0 = time.perf_counter()
+        w.write(obs, act)
+        write_s.append(time.perf_counter() - c0)
+    rep = w.close(success=True)
+    wall = time.perf_counter() - start
+    ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    return {"frames": n, "written": rep.frames, "dropped": rep.dropped, "late_ticks": late, "wall_s": wall,
+            "writer_cpu_ms_per_frame": 1e3 * rep.writer_cpu_s / max(rep.frames, 1),
+            "write_call_ms_median": 1e3 * statistics.median(write_s),
+            "write_call_ms_p99": 1e3 * float(np.percentile(write_s, 99)),
+            "process_cpu_pct": 100 * cpu / wall, "mb": rep.bytes / 1e6,
+            "mb_per_min": rep.bytes / 1e6 * 60.0 / seconds}
+
+
+def decode_rate(path: Path, rgb: bool, repeats: int = 3) -> tuple[float, int]:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        with EpisodeReader(path) as ep:
+            arr = ep.load_arrays(rgb=rgb)
+        rates.append(len(arr) / (time.perf_counter() - t0))
+    return statistics.median(rates), len(arr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--pool", type=int, default=90, help="distinct stand-in frames to cycle through")
+    ap.add_argument("--task", default="pick-place")
+    ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--out", type=Path, default=None, help="keep the recorded files here")
+    args = ap.parse_args(argv)
+    tmp = Path(args.out or tempfile.mkdtemp(prefix="sgdapp-bench-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+
+    t0 = time.perf_counter()
+    camera, pool = sim_pool(args.task, args.width, args.height, args.pool)
+    print(f"stand-in rendered {len(pool)} frames at {args.width}x{args.height} "
+          f"({1e3 * (time.perf_counter() - t0) / len(pool):.0f} ms/frame incl. physics)", file=sys.stderr)
+    rows = []
+    for fmt in ("jpeg", "png"):
+        path = tmp / f"realtime_{fmt}.mcap"
+        path.unlink(missing_ok=True)
+        cfg = WriterConfig(color_format=fmt, jpeg_quality=args.jpeg_quality)
+        r = record_realtime(path, camera, pool, args.fps, args.seconds, cfg)
+        rgb_rate, _ = decode_rate(path, rgb=True, repeats=1)
+        depth_rate, _ = decode_rate(path, rgb=False, repeats=1)
+        rows.append((f"{args.width}x{args.height} @{args.fps:g} Hz, {args.seconds:g} s, colour {fmt}", r,
+                     depth_rate, rgb_rate))
+
+    # Training decode rate at the policy's resolution, on a real stand-in episode.
+    camera_s, pool_s = sim_pool(args.task, 320, 240, 100)
+    small = tmp / "decode_320x240.mcap"
+    small.unlink(missing_ok=True)
+    with EpisodeWriter(small, EpisodeInfo(task=args.task, robot="sim", camera=camera_s, teleop="expert"),
+                       WriterConfig(block_when_full=True)) as w:
+        for k, (obs, act) in enumerate(pool_s):
+            w.write(replace(obs, t=0.1 * k), act)
+        w.close(success=True)
+    d_rate, n_small = decode_rate(small, rgb=False)
+    r_rate, _ = decode_rate(small, rgb=True)
+
+    print()
+    print("| run | frames | dropped | writer CPU ms/frame | write() ms median / p99 | process CPU % | "
+          "MB/min | decode fps depth-only / with colour |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, r, dr, rr in rows:
+        print(f"| {name} | {r['written']}/{r['frames']} | {r['dropped']} | {r['writer_cpu_ms_per_frame']:.1f} | "
+              f"{r['write_call_ms_median']:.2f} / {r['write_call_ms_p99']:.2f} | {r['process_cpu_pct']:.0f} | "
+              f"{r['mb_per_min']:.0f} | {dr:.0f} / {rr:.0f} |")
+    print(f"| decode for training, 320x240 stand-in episode, {n_small} frames, median of 3 | | | | | | | "
+          f"{d_rate:.0f} / {r_rate:.0f} |")
+    print(f"\nfiles in {tmp}", file=sys.stderr)
+    worst = max(r["dropped"] for _, r, _, _ in rows)
+    return 0 if worst == 0 and d_rate >= 300 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
