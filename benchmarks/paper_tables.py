@@ -1,0 +1,312 @@
+"""The paper's four experiments on the UR5e stand-in, as resumable cells.
+
+    .venv/bin/python benchmarks/paper_tables.py [--experiments main,ablations,region,camera]
+        [--tasks pick-place,push,sweep-into,shelf-place] [--seeds 0,1,2] [--episodes 50]
+        [--steps 3000] [--batch 64] [--workers 2] [--ray ADDRESS] [--report-only]
+
+1. main: success with 10 demos, presets `sgd` and `dp3`, every task (k = 1, nominal camera).
+2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1).
+3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
+   `sgd` against `dp3` (demos always come from k = 1, the "demonstrated region").
+4. camera: six offsets of the camera, `sgd` against `dp3`.
+
+Every cell (task, preset, training seed, setting) is an independent job through the real
+command line (`sgdapp record`, `sgdapp train`, `sgdapp eval`); its JSON lands in
+`benchmarks/results/cells/` as soon as it is done and is skipped when the script runs again,
+so the tables fill over several runs and survive interruptions. Demos and checkpoints are
+cached under `benchmarks/results/work/` (not committed). Cells run in a local process pool, or
+on a Ray cluster with `--ray ADDRESS` (Ray must be installed there; nothing else changes).
+`--report-only` rebuilds `benchmarks/results/paper_tables.{json,md}` and the PNG plots from the
+cells already present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+CELLS = RESULTS / "cells"
+WORK = RESULTS / "work"
+SGDAPP = [sys.executable, "-m", "sgdapp.app.cli"]
+
+# The paper's viewpoint changes: translations of 8 cm, rotations of 12-15 degrees about the
+# camera's look-at point (see sim/camera.py).
+CAMERA_OFFSETS = {
+    "tx+8cm": (0.08, 0, 0, 0, 0, 0),
+    "ty+8cm": (0, 0.08, 0, 0, 0, 0),
+    "tz+8cm": (0, 0, 0.08, 0, 0, 0),
+    "rx+12deg": (0, 0, 0, 12, 0, 0),
+    "ry+12deg": (0, 0, 0, 0, 12, 0),
+    "rz+15deg": (0, 0, 0, 0, 0, 15),
+}
+REGION_TASKS = ("pick-place", "push", "sweep-into")
+ALL_TASKS = ("pick-place", "push", "sweep-into", "shelf-place")
+
+
+@dataclass(frozen=True)
+class Budget:
+    steps: int
+    batch: int
+    demos: int = 10
+
+
+@dataclass(frozen=True)
+class Cell:
+    experiment: str
+    task: str
+    preset: str
+    seed: int
+    setting: str  # "k=1", "k=4", "camera:tx+8cm", ...
+    region_scale: float = 1.0
+    camera_offset: tuple[float, ...] = (0.0,) * 6
+
+    @property
+    def key(self) -> str:
+        return f"{self.experiment}/{self.task}_{self.preset}_s{self.seed}_{self.setting.replace(':', '-')}"
+
+    @property
+    def path(self) -> Path:
+        return CELLS / f"{self.key}.json"
+
+
+def plan(experiments: list[str], tasks: list[str], seeds: list[int]) -> list[Cell]:
+    cells: list[Cell] = []
+    for exp in experiments:
+        for task in tasks:
+            for seed in seeds:
+                if exp == "main":
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in ("sgd", "dp3")]
+                elif exp == "ablations":
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in ("no-cat", "base-frame", "no-aug")]
+                elif exp == "region" and task in REGION_TASKS:
+                    cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
+                              for p in ("sgd", "dp3") for k in (1, 2, 4, 6)]
+                elif exp == "camera":
+                    cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
+                              for p in ("sgd", "dp3") for name, off in CAMERA_OFFSETS.items()]
+    return cells
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
+        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=dict(os.environ, MUJOCO_GL="egl"))
+    if proc.returncode != 0:
+        raise RuntimeError(f"command failed ({proc.returncode}): {' '.join(cmd)}; see {log}")
+
+
+def _locked(path: Path):
+    """An exclusive marker so two workers never build the same dataset or checkpoint."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(path, "w")  # noqa: SIM115 - held for the caller's block
+    fcntl.flock(f, fcntl.LOCK_EX)
+    return f
+
+
+def ensure_demos(task: str, budget: Budget) -> Path:
+    data = WORK / "data" / task
+    with _locked(WORK / "locks" / f"data_{task}.lock"):
+        if not (data / "dataset.json").exists():
+            _run([*SGDAPP, "record", "--robot", "sim", "--teleop", "expert", "--task", task, "--episodes",
+                  str(budget.demos), "--out", str(data), "--seed", "0", "--until-success", "--headless"],
+                 WORK / "logs" / f"record_{task}.log")
+    return data
+
+
+def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float]:
+    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}"
+    data = ensure_demos(task, budget)
+    with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
+        stamp = ckpt / "train_wall_s.txt"
+        if not stamp.exists():
+            t0 = time.perf_counter()
+            _run([*SGDAPP, "train", str(data), "--out", str(ckpt), "--preset", preset, "--steps", str(budget.steps),
+                  "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto"],
+                 WORK / "logs" / f"train_{ckpt.name}.log")
+            stamp.write_text(f"{time.perf_counter() - t0:.1f}\n")
+        return ckpt, float(stamp.read_text())
+
+
+def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
+    """Train (or reuse) the checkpoint, evaluate, write the cell's JSON; returns it."""
+    if cell.path.exists():
+        return json.loads(cell.path.read_text())
+    import torch
+
+    torch.set_num_threads(1)
+    ckpt, train_s = ensure_checkpoint(cell.task, cell.preset, cell.seed, budget)
+    out = WORK / "eval" / f"{cell.key}.json"
+    offset = ",".join(f"{v:g}" for v in cell.camera_offset)
+    _run([*SGDAPP, "eval", "--ckpt", str(ckpt), "--task", cell.task, "--episodes", str(episodes),
+          "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
+          "--out", str(out), "--json"], WORK / "logs" / f"eval_{cell.key.replace('/', '_')}.log")
+    report = json.loads(out.read_text())
+    result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, "checkpoint": str(ckpt),
+              "machine": machine(), **{k: report[k] for k in ("task", "episodes", "successes", "success_rate",
+                                                                "ci95_low", "ci95_high", "seeds", "wall_s")}}
+    cell.path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cell.path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(cell.path)
+    return result
+
+
+def machine() -> str:
+    return f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+
+
+# --- reporting ---------------------------------------------------------------------------------
+
+def load_cells() -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(CELLS.rglob("*.json"))]
+
+
+def aggregate(results: list[dict]) -> dict:
+    """Mean success over training seeds per (experiment, task, preset, setting)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        c = r["cell"]
+        groups.setdefault((c["experiment"], c["task"], c["preset"], c["setting"]), []).append(r)
+    table = {}
+    for (exp, task, preset, setting), rs in sorted(groups.items()):
+        rates = [r["success_rate"] for r in rs]
+        table.setdefault(exp, []).append({
+            "task": task, "preset": preset, "setting": setting, "seeds": sorted(r["cell"]["seed"] for r in rs),
+            "episodes_per_seed": rs[0]["episodes"], "mean_success": sum(rates) / len(rates),
+            "per_seed": rates, "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
+            "train_wall_s": [r["train_wall_s"] for r in rs], "budget": rs[0]["budget"],
+        })
+    return table
+
+
+def markdown(table: dict) -> str:
+    lines = ["# The paper's experiments on the UR5e stand-in", "",
+             f"Machine: {machine()}. Success rates are means over the training seeds listed, "
+             "each from the stated number of closed-loop evaluation episodes on evaluation seeds that "
+             "never overlap the demo seeds (demos: 10 expert episodes, seeds from 0, k = 1).", ""]
+    for exp, rows in table.items():
+        budget = rows[0]["budget"]
+        lines += [f"## {exp}", "", f"Budget: {budget['steps']} steps of batch {budget['batch']}.", "",
+                  "| task | preset | setting | success % | per seed | episodes/seed | train min |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            per = ", ".join(f"{100 * v:.0f}" for v in r["per_seed"])
+            train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
+            lines.append(f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | "
+                         f"{per} (seeds {r['seeds']}) | {r['episodes_per_seed']} | {train_min:.1f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plots(table: dict) -> list[Path]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no PNG plots (pip install matplotlib)")
+        return []
+    written = []
+    for exp, rows in table.items():
+        fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 3.5))
+        labels = [f"{r['task']}\n{r['preset']}\n{r['setting']}" for r in rows]
+        colours = ["tab:blue" if r["preset"] == "sgd" else "tab:orange" if r["preset"] == "dp3" else "tab:green"
+                   for r in rows]
+        ax.bar(range(len(rows)), [100 * r["mean_success"] for r in rows], color=colours)
+        ax.set_xticks(range(len(rows)), labels, fontsize=6)
+        ax.set_ylabel("success %")
+        ax.set_ylim(0, 100)
+        ax.set_title(exp)
+        fig.tight_layout()
+        path = RESULTS / f"paper_{exp}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def report() -> None:
+    results = load_cells()
+    if not results:
+        print("no cells yet")
+        return
+    table = aggregate(results)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "paper_tables.json").write_text(json.dumps({"machine": machine(), "tables": table}, indent=2))
+    (RESULTS / "paper_tables.md").write_text(markdown(table))
+    for p in plots(table):
+        print(f"wrote {p}")
+    print(markdown(table))
+
+
+# --- execution ---------------------------------------------------------------------------------
+
+def run_local(cells: list[Cell], budget: Budget, episodes: int, workers: int) -> None:
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(run_cell, c, budget, episodes): c for c in cells}
+        for fut in as_completed(futures):
+            c = futures[fut]
+            try:
+                r = fut.result()
+                print(f"[done] {c.key}: {100 * r['success_rate']:.0f}% of {r['episodes']}", flush=True)
+            except Exception as exc:  # one failed cell does not stop the others
+                print(f"[fail] {c.key}: {exc}", flush=True)
+
+
+def run_ray(cells: list[Cell], budget: Budget, episodes: int, address: str) -> None:
+    import ray  # an existing cluster engine; installed where the user runs it
+
+    ray.init(address=address)
+    remote = ray.remote(num_cpus=1)(run_cell)
+    pending = {remote.remote(c, budget, episodes): c for c in cells}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        c = pending.pop(done[0])
+        try:
+            r = ray.get(done[0])
+            print(f"[done] {c.key}: {100 * r['success_rate']:.0f}%", flush=True)
+        except Exception as exc:
+            print(f"[fail] {c.key}: {exc}", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--experiments", default="main,ablations,region,camera")
+    ap.add_argument("--tasks", default=",".join(ALL_TASKS))
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ray", default=None, help="address of a Ray cluster to run the cells on")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    if not args.report_only:
+        cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")])
+        todo = [c for c in cells if not c.path.exists()]
+        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run", flush=True)
+        budget = Budget(steps=args.steps, batch=args.batch)
+        if args.ray:
+            run_ray(todo, budget, args.episodes, args.ray)
+        else:
+            run_local(todo, budget, args.episodes, args.workers)
+    report()
+
+
+if __name__ == "__main__":
+    main()
