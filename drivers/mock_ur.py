@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from sgdapp.drivers import rtde_protocol as rp
 from sgdapp.drivers import ur5e_dh, urscript
-from sgdapp.drivers.interfaces import Robot, RobotState
+from sgdapp.drivers.interfaces import Robot, RobotError, RobotState
 from sgdapp.drivers.mock_net import TcpServer
 from sgdapp.drivers.mock_program import ProgramEmulator
 from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
@@ -263,8 +263,13 @@ class MockURController:
             self._advance_modes(now)
             q_cmd = self._command(now)
             if q_cmd is not None:
-                self._q_cmd = q_cmd
-                self.backend.servo_joints(q_cmd)
+                try:
+                    self.backend.servo_joints(q_cmd)
+                    self._q_cmd = q_cmd
+                except (RobotError, ValueError) as exc:
+                    # What a real controller does when a joint would leave its range.
+                    log.warning("mock: backend refused a joint target (%s): protective stop", exc)
+                    self.trigger_protective_stop()
             self.gripper.apply()
             self._prev_tcp = self._state.tcp
             self._state = self.backend.sync()

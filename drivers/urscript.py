@@ -22,9 +22,9 @@ PROGRAM_NAME = "sgdapp_control"
 PROGRAM_MARKER = "# sgdapp control program"
 PROGRAM_VERSION = 1
 
-# UR5e joint position limits (rad) and a conservative speed limit (rad/s) per joint.
-UR5E_Q_MIN = (-2 * math.pi,) * 6
-UR5E_Q_MAX = (2 * math.pi,) * 6
+# UR5e joint position limits (rad): +-360 deg, the elbow +-180 deg.
+UR5E_Q_MAX = (2 * math.pi, 2 * math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
+UR5E_Q_MIN = tuple(-v for v in UR5E_Q_MAX)
 
 
 class Mode(IntEnum):

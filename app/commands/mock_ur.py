@@ -1,0 +1,84 @@
+"""`sgdapp mock-ur`: a mock UR controller on loopback, backed by the MuJoCo stand-in.
+
+Real TCP servers for RTDE, the dashboard, the script ports and the Robotiq socket, so the UR5e
+driver (ours, or a third-party client) can be run end to end without an arm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import sys
+import time
+
+from sgdapp.app.errors import CliError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("mock-ur", help="run a mock UR5e controller (RTDE, dashboard, script, gripper)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
+    p.add_argument("--port-offset", type=int, default=0,
+                   help="added to every port (30004 RTDE, 29999 dashboard, 30001-30003, 63352)")
+    p.add_argument("--task", default="pick-place", help="stand-in task whose scene the arm works in")
+    p.add_argument("--backend", choices=("sim", "kinematic"), default="sim",
+                   help="sim: MuJoCo stand-in; kinematic: plain-numpy arm (no physics)")
+    p.add_argument("--powered", action="store_true", help="start powered with brakes released")
+    p.add_argument("--unlock-delay", type=float, default=5.0,
+                   help="seconds after a protective stop before it may be unlocked (real: 5)")
+    p.add_argument("--seconds", type=float, default=0.0, help="exit after this long (0: until Ctrl-C)")
+    p.set_defaults(func=cmd_mock_ur)
+
+
+def _backend(args: argparse.Namespace):
+    if args.backend == "kinematic":
+        from sgdapp.drivers.mock_backend import KinematicArm
+
+        return KinematicArm(), None
+    try:
+        from sgdapp.sim.env import SimConfig, SimEnv
+    except ImportError as exc:
+        raise CliError(f"the MuJoCo stand-in is not available ({exc}); use --backend kinematic") from exc
+    try:
+        env = SimEnv(args.task, SimConfig(render=False))
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    env.reset(0)
+    return env.robot, env.kinematics.ik
+
+
+def cmd_mock_ur(args: argparse.Namespace) -> int:
+    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+
+    try:
+        addr = ipaddress.ip_address(args.host)
+    except ValueError as exc:
+        raise CliError(f"--host must be an IP address, got {args.host!r}") from exc
+    if not addr.is_loopback:
+        print(f"warning: binding {args.host}: the mock accepts robot commands from the network",
+              file=sys.stderr)
+    if not 0 <= args.port_offset <= 65535 - 63352:
+        raise CliError("--port-offset must keep every port below 65536")
+    if not args.unlock_delay >= 0:
+        raise CliError("--unlock-delay must be >= 0")
+    backend, ik = _backend(args)
+    ports = MockPorts().offset(args.port_offset)
+    mock = MockURController(backend, MockConfig(host=args.host, ports=ports, powered=args.powered,
+                                                protective_unlock_delay=args.unlock_delay), ik=ik)
+    try:
+        mock.start()
+    except OSError as exc:
+        raise CliError(f"cannot bind the mock's ports on {args.host} (offset {args.port_offset}): {exc}; "
+                       "try --port-offset") from exc
+    p = mock.ports
+    print(f"mock UR controller on {args.host}: RTDE {p.rtde}, dashboard {p.dashboard}, "
+          f"script {p.primary}/{p.secondary}/{p.realtime}, gripper {p.gripper} "
+          f"(backend {args.backend}, task {args.task}); Ctrl-C to stop", flush=True)
+    try:
+        t_end = time.monotonic() + args.seconds if args.seconds > 0 else None
+        while t_end is None or time.monotonic() < t_end:
+            time.sleep(0.1)
+    finally:
+        mock.close()
+        if mock.cycle_overruns:
+            print(f"mock: {mock.cycle_overruns} control cycles overran", file=sys.stderr)
+    return 0

@@ -1,0 +1,90 @@
+"""`sgdapp mock-ur` as a process, and the mock backed by the MuJoCo stand-in."""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from sgdapp.app.cli import main
+from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox
+from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _free_offset() -> int:
+    for _ in range(50):
+        off = random.randrange(1000, 1900)
+        ok = True
+        for p in (MockPorts().offset(off).__dict__.values()):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", p))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return off
+    pytest.skip("no free port offset")
+
+
+def test_cli_mock_serves_our_driver() -> None:
+    off = _free_offset()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "sgdapp.app.cli", "mock-ur", "--backend", "kinematic",
+                             "--port-offset", str(off), "--seconds", "20"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        assert f"RTDE {30004 + off}" in line, proc.stderr.read() if proc.poll() is not None else line
+        with UR5eRobot(UR5eConfig.for_ports(MockPorts().offset(off), power_on=True)) as robot:
+            q0 = robot.state().q.copy()
+            for i in range(100):
+                robot.servo_joints(q0 + np.array([0.001 * i, 0, 0, 0, 0, 0]))
+                robot.sync()
+            time.sleep(0.05)
+            assert robot.state().q[0] == pytest.approx(q0[0] + 0.099, abs=1e-3)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_cli_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["mock-ur", "--backend", "kinematic", "--host", "localhost-ish"]) == 2
+    assert "IP address" in capsys.readouterr().err
+    assert main(["mock-ur", "--port-offset", "9999999"]) == 2
+
+
+def test_mock_backed_by_the_stand_in_moves_the_sim_arm() -> None:
+    pytest.importorskip("mujoco")
+    from sgdapp.sim.env import SimConfig, SimEnv
+
+    env = SimEnv("pick-place", SimConfig(render=False))
+    env.reset(0)
+    mock = MockURController(env.robot, MockConfig(ports=MockPorts.ephemeral(), powered=True),
+                            ik=env.kinematics.ik).start()
+    try:
+        with UR5eRobot(UR5eConfig.for_ports(mock.ports)) as robot:
+            start = robot.state().tcp
+            np.testing.assert_allclose(start, env.robot.state().tcp, atol=1e-6)
+            p0 = start[:3, 3]
+            box = WorkspaceBox(lo=tuple(p0 - 0.15), hi=tuple(p0 + 0.15))
+            streamer = MotionStreamer(StreamerConfig(box=box), start)
+            goal = p0 + np.array([0.05, -0.04, -0.06])
+            streamer.set_target(goal)
+            for _ in range(600):
+                robot.servo_tcp(streamer.step())
+                robot.sync()
+            np.testing.assert_allclose(env.robot.state().tcp[:3, 3], goal, atol=0.004)
+            robot.set_gripper(1.0)
+            robot.gripper.wait(timeout=3.0)
+            assert env.robot.state().gripper > 0.9
+    finally:
+        mock.close()
