@@ -309,38 +309,52 @@ class Dataset:
         return dest
 
     def repair(self) -> list[RepairResult]:
-        """Rewrite every crash-cut episode with a summary and index it as incomplete.
+        """Make every crash leftover usable; returns what was rewritten.
 
-        Covers unindexed files and indexed ones whose file lost its summary. Each is checked on
-        its own: one unreadable file is reported and skipped, not fatal to the others.
+        A crash-cut file (no summary) is rewritten with one, keeping every intact chunk, and
+        indexed as incomplete. An unindexed file that is complete (the process died between
+        closing it and updating the index) is indexed as it is, unchanged. Each file is handled
+        on its own: an unreadable one is reported and skipped, not fatal to the others.
         """
         self._require_lock()
         results: list[RepairResult] = []
         errors: list[str] = []
-        todo = list(self.unindexed())
+        todo: list[tuple[Path, bool]] = []  # (path, already complete)
+        for path in self.unindexed():
+            try:
+                with EpisodeReader(path, verify_crc=True) as ep:
+                    todo.append((path, ep.complete))
+            except EpisodeError as exc:
+                errors.append(str(exc))
         for e in self.entries:
             if e.path.is_file():
                 try:
                     with EpisodeReader(e.path) as ep:
                         if not ep.complete:
-                            todo.append(e.path)
+                            todo.append((e.path, False))
                 except EpisodeError as exc:
                     errors.append(str(exc))
-        for path in todo:
-            try:
-                res = repair_episode(path, backup_dir=self.root / TRASH)
-            except EpisodeError as exc:
-                errors.append(str(exc))
-                continue
-            meta = EpisodeReader(path)
-            with meta as ep:
+        for path, complete in todo:
+            res = None
+            if not complete:
+                try:
+                    res = repair_episode(path, backup_dir=self.root / TRASH)
+                except EpisodeError as exc:
+                    errors.append(str(exc))
+                    continue
+            with EpisodeReader(path) as ep:
                 md = ep.metadata
+                frames, duration = len(ep), float(md["duration"])
             self.entries = [e for e in self.entries if e.path.resolve() != path.resolve()]
-            self.entries.append(self._entry_for(path, res.frames, res.duration, md.get("success"), False,
-                                                int(md.get("dropped_frames") or 0), str(md.get("task", "")),
-                                                md.get("seed"), f"repaired: {res.problem}"))
+            self.entries.append(self._entry_for(
+                path, frames, duration, md.get("success"), bool(md.get("complete")),
+                int(md.get("dropped_frames") or 0), str(md.get("task", "")), md.get("seed"),
+                f"repaired: {res.problem}" if res else "indexed after a crash"))
             self._save()
-            results.append(res)
+            if res is not None:
+                results.append(res)
+            else:
+                log.warning("%s: complete but missing from the index; indexed it unchanged", path.name)
         if errors:
             raise DatasetError("; ".join(errors) + (f" (repaired {len(results)} other file(s))" if results else ""))
         return results

@@ -120,6 +120,7 @@ class EpisodeWriter:
         self._error: BaseException | None = None
         self._closed = False
         self._success_logged = False
+        self._unreported_drops = 0
         self._cpu = 0.0
         self._q: queue.Queue = queue.Queue(maxsize=self.config.queue_size)
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
@@ -175,9 +176,16 @@ class EpisodeWriter:
                 self._q.put_nowait(item)
         except queue.Full:
             self._dropped += 1
+            self._unreported_drops += 1
             if self._dropped == 1 or self._dropped % 50 == 0:
                 log.warning("%s: writer queue full, dropped %d step(s) so far", self.path.name, self._dropped)
             return False
+        if self._unreported_drops:  # mark the gap in /events, without ever blocking the loop
+            try:
+                self._q.put_nowait(("event", t, "drop", {"count": self._unreported_drops, "total": self._dropped}))
+                self._unreported_drops = 0
+            except queue.Full:
+                pass
         return True
 
     def event(self, name: str, t: float | None = None, **detail: Any) -> None:
@@ -194,6 +202,9 @@ class EpisodeWriter:
         self._closed = True
         if self._thread.is_alive():
             t = self._last_t if self._last_t is not None else 0.0
+            if self._unreported_drops:
+                self._q.put(("event", t, "drop", {"count": self._unreported_drops, "total": self._dropped}))
+                self._unreported_drops = 0
             if success and not self._success_logged:
                 self._q.put(("event", t, "success", {}))
             self._q.put(("event", t, "stop", {"success": success, "dropped": self._dropped}))

@@ -257,3 +257,29 @@ def test_copy_of_dataset_is_self_contained(ds3, tmp_path):
     ds = Dataset.open(dst)
     assert [e.path.parent for e in ds.entries] == [dst.resolve() / "episodes"] * 3
     assert ds.validate() == []
+
+
+def test_complete_but_unindexed_file_is_indexed_unchanged(ds3):
+    """A kill between closing an episode and saving the index loses nothing."""
+    src = ds3.entries[2].path
+    extra = ds3.episodes_dir / "episode_000003.mcap"
+    shutil.copy(src, extra)
+    digest = sha256_of(extra)
+    with ds3.lock():
+        assert ds3.repair() == []
+    ds = Dataset.open(ds3.root)
+    e = ds.entries[-1]
+    assert (e.id, e.complete, e.success, e.frames, e.sha256) == (3, True, True, 5, digest)
+    assert sha256_of(extra) == digest
+
+
+def test_discard_while_recording_keeps_the_index(ds3):
+    with ds3.lock():
+        w = ds3.begin_episode(info(), PNG)
+        w.write(fake_obs(0), fake_action(0))
+        moved = ds3.discard(w)
+    assert moved.parent.name == "trash" and moved.exists()
+    with EpisodeReader(moved) as ep:
+        assert [e["event"] for e in ep.events()][-2:] == ["discard", "stop"]
+    assert [e.id for e in Dataset.open(ds3.root).entries] == [0, 1, 2]
+    assert Dataset.open(ds3.root).unindexed() == []

@@ -161,7 +161,11 @@ def test_drops_are_counted_and_reported(tmp_path, monkeypatch, caplog):
     with EpisodeReader(path) as ep:
         assert len(ep) == accepted
         assert ep.metadata["dropped_frames"] == report.dropped
-        assert ep.events()[-1]["detail"]["dropped"] == report.dropped
+        events = ep.events()
+        assert events[-1]["detail"]["dropped"] == report.dropped
+        drops = [e for e in events if e["event"] == "drop"]
+        assert drops and drops[-1]["detail"]["total"] <= report.dropped
+        assert sum(e["detail"]["count"] for e in drops) <= report.dropped
 
 
 def test_chunks_are_flushed_by_device_time_while_open(tmp_path):

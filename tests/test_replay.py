@@ -98,10 +98,13 @@ def test_serve_binds_loopback_only(tmp_path):
             addrs = _listening_addresses(port)
         assert addrs, f"nothing listened on port {port}: {proc.stderr.read() if proc.poll() is not None else ''}"
         assert addrs <= {"127.0.0.1", "::1", "::ffff:127.0.0.1"}, addrs
+        proc.terminate()  # stopping the command stops the server it started
+        assert proc.wait(timeout=20) is not None
+        deadline = time.monotonic() + 20
+        while _listening_addresses(port) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _listening_addresses(port), "the rerun server outlived `sgdapp replay --serve`"
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
+        if proc.poll() is None:
             proc.kill()
             proc.wait()

@@ -7,6 +7,8 @@ Writes a `.rrd` (`--save`), opens a viewer (`--spawn`) or serves the recording o
 from __future__ import annotations
 
 import argparse
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -65,13 +67,49 @@ def run(args: argparse.Namespace) -> int:
     print(f"logged {len(counts)} episode(s), {frames} frames -> {out}", file=sys.stderr)
     if args.save is not None:
         return 0
-    cmd = [sys.executable, "-m", "rerun", "--bind", "127.0.0.1", "--port", str(args.port)]
+    cmd = [_rerun_binary(), "--bind", "127.0.0.1", "--port", str(args.port)]
     if args.serve:
         cmd.append("--serve-grpc")
         print(f"serving on rerun+http://127.0.0.1:{args.port}/proxy (Ctrl-C to stop)", file=sys.stderr)
     cmd.append(str(out))
+    return _run_child(cmd)
+
+
+def _rerun_binary() -> str:
+    """The viewer/server binary shipped with rerun-sdk (run directly, so stopping us stops it)."""
     try:
-        proc = subprocess.run(cmd, check=False)
-    except FileNotFoundError as exc:
-        raise CliError(f"cannot start the Rerun viewer: {exc}") from exc
-    return proc.returncode
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise CliError("cannot find the `rerun` binary (it ships with rerun-sdk)")
+    return found
+
+
+def _run_child(cmd: list[str]) -> int:
+    """Run the viewer/server in the foreground; SIGTERM, SIGHUP or Ctrl-C stop it too."""
+    proc = subprocess.Popen(cmd)
+
+    def stop(signum, _frame):
+        proc.terminate()
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        return 130
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if proc.poll() is None:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
