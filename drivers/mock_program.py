@@ -56,10 +56,19 @@ class ProgramEmulator:
         self._v_cmd = np.zeros(6)
         self._decel: Decelerator | None = None
         self.servo_log: list[tuple[int, float]] = []  # (seq, monotonic time) when first servoed
+        self._fresh_at: float | None = None
+        self._last_now: float | None = None
 
     def _halt(self, code: ProgramState) -> None:
         self.state = code
         self._decel = Decelerator(self._q_cmd, self._v_cmd, self.config.stop_deceleration)
+
+    def hold(self, now: float) -> Command:
+        """A cycle while the program is stopped: finish any braking, then stay."""
+        dt = self.config.dt if self._last_now is None else min(max(now - self._last_now, self.config.dt),
+                                                                 10 * self.config.dt)
+        self._last_now = now
+        return self._hold(dt)
 
     def _hold(self, dt: float) -> Command:
         if self._decel is not None:
@@ -76,12 +85,17 @@ class ProgramEmulator:
              ik: Callable[[np.ndarray, np.ndarray], np.ndarray], now: float) -> Command:
         """One controller cycle. `ik(pose6, q_near)` plays get_inverse_kin."""
         cfg = self.config
-        dt = cfg.dt
+        # A real controller's cycles are hard real time; the mock's thread is not. Use elapsed
+        # wall time for the watchdog and the braking so that a starved mock still stops on time.
+        dt = cfg.dt if self._last_now is None else min(max(now - self._last_now, cfg.dt), 10 * cfg.dt)
+        self._last_now = now
         if self.last_seq is None:
             self.last_seq = seq
+            self._fresh_at = now
         if seq != self.last_seq:
             self.stale = 0
             self.last_seq = seq
+            self._fresh_at = now
             fresh = True
         else:
             self.stale += 1
@@ -99,7 +113,7 @@ class ProgramEmulator:
                 self._decel = Decelerator(self._q_cmd, self._v_cmd, cfg.stop_deceleration)
             self.state = ProgramState.READY
             return self._hold(dt)
-        if self.stale > cfg.watchdog_cycles:
+        if now - (self._fresh_at or now) > cfg.watchdog:
             self._halt(ProgramState.HALT_WATCHDOG)
             return self._hold(dt)
         if mode not in (Mode.SERVO_JOINTS, Mode.SERVO_TCP):

@@ -321,8 +321,7 @@ class MockURController:
         mode = int(self._inputs[f"input_int_register_{regs.mode}"])  # type: ignore[call-overload]
         target = np.array([self._inputs[f"input_double_register_{i}"] for i in regs.targets], dtype=float)
         if not self._program_playing:
-            cmd = prog._hold(prog.config.dt)  # finish a safety deceleration, then stay
-            return cmd.q
+            return prog.hold(now).q  # finish a safety deceleration, then stay
         cmd = prog.step(seq, mode, target, lambda p, qn: self._ik(pose_to_matrix(p), qn), now)
         self._outputs_regs[f"output_int_register_{regs.state}"] = int(prog.state)
         self._outputs_regs[f"output_int_register_{regs.echo}"] = int(prog.echo)

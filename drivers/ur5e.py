@@ -53,6 +53,7 @@ class UR5eConfig:
     program: ProgramConfig = field(default_factory=ProgramConfig)
     connect_timeout: float = 2.0
     program_start_timeout: float = 2.0
+    sync_timeout: float = 0.5  # s without a state package before sync() reports a lost stream
     power_on: bool = False  # power on and release the brakes when the arm is off
     power_on_timeout: float = 15.0
     use_dashboard: bool = True
@@ -268,7 +269,7 @@ class UR5eRobot:
                 self._last_target is not None:
             self._write(self._mode, self._last_target)
         self._wrote = False
-        st = self.rtde.wait_for_update(timeout=max(0.1, 50 * self.period))
+        st = self.rtde.wait_for_update(timeout=self.config.sync_timeout)
         self._check_program(st)
         return self._to_robot_state(st)
 

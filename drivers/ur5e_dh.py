@@ -38,13 +38,26 @@ def _error(T: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.concatenate([dp, dr])
 
 
-def ik(target: np.ndarray, q_seed: np.ndarray, tol: float = 1e-6, iters: int = 100) -> np.ndarray:
-    """Damped least squares from `q_seed` (the nearest solution, as the controller's qnear)."""
+def ik(target: np.ndarray, q_seed: np.ndarray, tol: float = 1e-6, iters: int = 40) -> np.ndarray:
+    """Damped least squares from `q_seed` (the nearest solution, as the controller's qnear).
+
+    Gives up early when the error stops shrinking, so an unreachable pose costs little time.
+    """
     q = np.asarray(q_seed, dtype=np.float64).copy()
     eps = 1e-6
+    best = np.inf
+    stuck = 0
     for _ in range(iters):
         T = fk(q)
         err = _error(T, target)
+        norm_err = float(np.linalg.norm(err))
+        if norm_err > 0.999 * best:
+            stuck += 1
+            if stuck >= 3:
+                break
+        else:
+            stuck = 0
+        best = min(best, norm_err)
         if np.linalg.norm(err[:3]) < tol and np.linalg.norm(err[3:]) < 10 * tol:
             if np.any(np.abs(q) > Q_LIMIT):
                 break

@@ -83,7 +83,7 @@ def test_cartesian_trajectory_followed(mock: MockURController) -> None:
 
 WATCHDOG_CLIENT = r"""
 import sys, numpy as np
-from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
+from sgdapp.drivers.ur5e import ControlProgramError, UR5eConfig, UR5eRobot
 from sgdapp.drivers.mock_ur import MockPorts
 ports = MockPorts(*map(int, sys.argv[1:7]))
 robot = UR5eRobot(UR5eConfig.for_ports(ports, power_on=True, use_gripper=False))
@@ -91,7 +91,11 @@ q0 = robot.state().q.copy()
 i = 0
 while True:
     q = q0.copy(); q[0] += 0.15 * np.sin(i * 0.002 * 2.0); q[1] += 0.1 * np.sin(i * 0.002 * 1.5)
-    robot.servo_joints(q); robot.sync(); i += 1
+    try:
+        robot.servo_joints(q); robot.sync()
+    except ControlProgramError:  # this process was starved past the watchdog: carry on
+        pass
+    i += 1
     if i == 100:
         print("streaming", flush=True)
 """
@@ -104,8 +108,11 @@ def test_watchdog_stops_arm_when_client_is_killed(mock: MockURController) -> Non
         stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "streaming"
-        time.sleep(0.3)
-        assert np.max(np.abs(mock.robot_state().qd)) > 0.05  # moving
+        deadline = time.monotonic() + 5.0
+        while not (np.max(np.abs(mock.robot_state().qd)) > 0.05
+                   and mock.program.state == ProgramState.SERVOING):  # moving under the client
+            assert time.monotonic() < deadline, "client never streamed"
+            time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
         t_kill = time.monotonic()
         proc.wait(timeout=5)
