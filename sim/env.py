@@ -49,6 +49,7 @@ class SimConfig:
     max_delta: float = 0.05  # metres per step; larger deltas are scaled down
     max_delta_yaw: float = 0.3  # rad per step
     workspace: Workspace = field(default_factory=Workspace)
+    menagerie: str | None = None  # local MuJoCo Menagerie for mesh visuals (else $SGDAPP_MENAGERIE)
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.region_scale) or self.region_scale <= 0:
@@ -68,7 +69,7 @@ class SimEnv:
         self.task = make_task(task) if isinstance(task, str) else task
         self.config = config
         cam_cfg = config.camera()
-        spec = new_spec(cam_cfg, name=self.task.name)
+        spec = new_spec(cam_cfg, name=self.task.name, menagerie=config.menagerie)
         self.task.build(spec)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)

@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 from sgdapp.drivers.ur5e_model import add_ur5e
 from sgdapp.sim.camera import CameraConfig, mujoco_camera_pose
+from sgdapp.sim.menagerie import attach_visuals, menagerie_root
 
 ROBOT_LABEL = 255  # label-image value of the arm and gripper
 TABLE_HALF = (0.55, 0.65, 0.03)  # table half-sizes (x, y, thickness)
@@ -71,8 +72,11 @@ def add_floor(spec: mujoco.MjSpec) -> None:
     g.rgba = [0.35, 0.37, 0.40, 1]
 
 
-def new_spec(camera: CameraConfig, name: str) -> mujoco.MjSpec:
-    """A spec with physics options, the floor, lights, the robot and the camera; no table."""
+def new_spec(camera: CameraConfig, name: str, menagerie: str | None = None) -> mujoco.MjSpec:
+    """A spec with physics options, the floor, lights, the robot and the camera; no table.
+
+    `menagerie` (or $SGDAPP_MENAGERIE) points at a local MuJoCo Menagerie for mesh visuals.
+    """
     spec = mujoco.MjSpec()
     spec.modelname = name
     spec.compiler.degree = False
@@ -101,6 +105,9 @@ def new_spec(camera: CameraConfig, name: str) -> mujoco.MjSpec:
     light.dir = [-0.2, 0.3, -1.0]
     light.diffuse = [0.6, 0.6, 0.6]
     add_ur5e(spec.worldbody, spec=spec)
+    root = menagerie_root(menagerie)
+    if root is not None:
+        attach_visuals(spec, root)
     pos, quat = mujoco_camera_pose(camera.nominal_pose)
     cam = spec.worldbody.add_camera(name=camera.name, pos=pos.tolist(), quat=quat.tolist())
     cam.fovy = camera.fovy_deg
