@@ -150,8 +150,8 @@ class MockURController:
         self._held_inputs: dict[str, int] = {}
         self._rtde_conns: dict[int, _RTDEConnection] = {}
         self._next_conn = 1
-        self._snapshots: collections.deque[tuple[float, dict[str, object]]] = collections.deque()
-        self._snapshot: dict[str, object] = {}
+        self._snapshots: collections.deque[tuple[float, collections.abc.Mapping[str, object]]] = collections.deque()
+        self._snapshot: collections.abc.Mapping[str, object] = {}
         self._q_cmd = self._state.q.copy()
         self._prev_tcp = self._state.tcp.copy()
         self._tick = 0
@@ -337,10 +337,7 @@ class MockURController:
         robot_bits = (1 if powered else 0) | (2 if playing else 0)
         safety_bits = 1 | (4 if self.safety_mode == SAFETY_PROTECTIVE_STOP else 0)
         zeros6 = (0.0,) * 6
-        snap = dict(_DEFAULT_OUTPUTS)
-        snap.update(self._inputs_as_outputs())
-        snap.update(self._outputs_regs)
-        snap.update({
+        dynamic: dict[str, object] = {
             "timestamp": time.monotonic() - self._t0,
             "actual_q": tuple(st.q), "actual_qd": tuple(st.qd),
             "target_q": tuple(self._q_cmd), "target_qd": tuple(st.qd), "target_qdd": zeros6,
@@ -356,11 +353,10 @@ class MockURController:
             "actual_robot_voltage": 48.0 if powered else 0.0,
             "actual_joint_voltage": (48.0 if powered else 0.0,) * 6,
             "actual_execution_time": 0.2, "payload": 1.0, "tool_mode": 0,
-        })
-        self._snapshot = snap
-
-    def _inputs_as_outputs(self) -> dict[str, object]:
-        return {k: v for k, v in self._inputs.items() if k in rp.OUTPUT_TYPES}
+        }
+        # Layers instead of one merged dict: a cycle only builds what changes.
+        self._snapshot = collections.ChainMap(dynamic, dict(self._outputs_regs), dict(self._inputs),
+                                              _DEFAULT_OUTPUTS)
 
     # -- programs ------------------------------------------------------------------------------
 

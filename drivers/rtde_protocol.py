@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 PROTOCOL_VERSION = 2
@@ -273,12 +273,14 @@ class Recipe:
         for t in self.types:
             if t not in TYPE_FORMATS:
                 raise RTDEProtocolError(f"unsupported field type {t!r}")
+        # Built once: packing runs 500 times a second per client.
+        object.__setattr__(self, "_struct", struct.Struct(">" + "".join(TYPE_FORMATS[t] for t in self.types)))
 
     @property
     def struct(self) -> struct.Struct:
-        return struct.Struct(">" + "".join(TYPE_FORMATS[t] for t in self.types))
+        return self._struct  # type: ignore[attr-defined]
 
-    def pack(self, values: dict[str, object]) -> bytes:
+    def pack(self, values: Mapping[str, object]) -> bytes:
         """Payload of a data package (recipe id first)."""
         flat: list[object] = []
         for name, t in zip(self.names, self.types, strict=True):
@@ -317,5 +319,5 @@ class Recipe:
         return out
 
 
-def pack_data(recipe: Recipe, values: dict[str, object]) -> bytes:
+def pack_data(recipe: Recipe, values: Mapping[str, object]) -> bytes:
     return pack_packet(DATA_PACKAGE, recipe.pack(values))
