@@ -1,0 +1,364 @@
+"""Hardware selection (`--robot sim|ur5e --host H`, `--camera sim|realsense`) and the streamed step source.
+
+`build_rig` turns the command-line choice into a `Rig`: a `Robot`, a `Camera` and, in the
+stand-in, the `SimEnv` that owns scene resets and success checks. `RigSource` is the
+`StepSource` the interactive recorder and the deploy screen step at 10 Hz: every action becomes
+a TCP target for the Ruckig `MotionStreamer`, which is stepped once per 2 ms control cycle.
+A halt request is checked before every cycle, so the arm is stopped within one control cycle
+of the stop key, whatever the 10 Hz step is doing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sgdapp.app.errors import CliError
+from sgdapp.drivers.interfaces import (
+    Action,
+    Camera,
+    CameraFrame,
+    CameraInfo,
+    Observation,
+    Robot,
+    RobotState,
+    UnreachableTargetError,
+)
+from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, actions_to_targets, tool_yaw
+
+ROBOTS = ("sim", "ur5e")
+CAMERAS = ("sim", "realsense")
+# The stand-in's table workspace (SimEnv's box), also a sensible default for a tabletop UR5e.
+TABLE_BOX = WorkspaceBox(lo=(0.22, -0.42, 0.012), hi=(0.75, 0.42, 0.45))
+
+
+def add_hardware_args(p: argparse.ArgumentParser, task_required: bool = False) -> None:
+    """The flags every mode that touches hardware shares."""
+    p.add_argument("--robot", default="sim", choices=ROBOTS, help="sim: the MuJoCo stand-in; ur5e: a UR5e over RTDE")
+    p.add_argument("--host", default="127.0.0.1", help="UR controller address (with --robot ur5e)")
+    p.add_argument("--camera", default=None, choices=CAMERAS,
+                   help="camera (default: sim with --robot sim, realsense with --robot ur5e)")
+    p.add_argument("--serial", default=None, help="RealSense serial number (default: the first camera found)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="hand-eye calibration JSON: the camera pose in the robot base frame (RealSense)")
+
+
+class HardwareError(RuntimeError):
+    """The chosen robot or camera cannot be used; the message says why and what to do."""
+
+
+@dataclass
+class Rig:
+    """What a mode drives: a robot, a camera, and the stand-in's environment when simulated."""
+
+    robot: Robot
+    camera: Camera
+    kind: str
+    env: Any = None  # sgdapp.sim.env.SimEnv in the stand-in, else None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        for fn in reversed(self.closers):
+            with contextlib.suppress(Exception):  # closing must not hide the error that led here
+                fn()
+        self.closers.clear()
+
+
+@dataclass(frozen=True)
+class RigSpec:
+    robot: str = "sim"
+    camera: str | None = None
+    host: str = "127.0.0.1"
+    task: str = "pick-place"
+    width: int = 320
+    height: int = 240
+    realtime: bool = True
+    serial: str | None = None
+    calibration: Path | None = None
+    ports: Any = None  # MockPorts-like object (tests, `sgdapp mock-ur` on other ports)
+    region_scale: float = 1.0
+
+    @staticmethod
+    def from_args(args: argparse.Namespace, **overrides: Any) -> RigSpec:
+        keys = ("robot", "camera", "host", "task", "width", "height", "serial", "calibration", "region_scale")
+        kw = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+        kw.update(overrides)
+        return RigSpec(**kw)
+
+
+def build_rig(spec: RigSpec) -> Rig:
+    """Open the robot and camera the spec names; raise HardwareError with a clear message."""
+    if spec.robot not in ROBOTS:
+        raise HardwareError(f"unknown robot {spec.robot!r}; choose one of {', '.join(ROBOTS)}")
+    camera = spec.camera or ("sim" if spec.robot == "sim" else "realsense")
+    if camera not in CAMERAS:
+        raise HardwareError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
+    if spec.robot == "sim":
+        if camera != "sim":
+            raise HardwareError("the stand-in renders its own camera: use --camera sim with --robot sim")
+        env = _sim_env(spec)
+        rig = Rig(robot=env.robot, camera=ThreadSimCamera(env), kind="sim", env=env)
+        return rig
+    robot = _ur5e(spec)
+    rig = Rig(robot=robot, camera=None, kind="ur5e")  # type: ignore[arg-type]
+    rig.closers.append(robot.close)
+    try:
+        if camera == "realsense":
+            from sgdapp.drivers.realsense import RealSenseCamera, RealSenseConfig
+
+            rig.camera = RealSenseCamera(RealSenseConfig(width=spec.width, height=spec.height, serial=spec.serial,
+                                                         calibration=spec.calibration))
+        else:
+            env = _sim_env(spec)
+            rig.env = env
+            rig.camera = MirroredSimCamera(env, robot)
+            rig.closers.insert(0, env.close)
+        rig.closers.append(rig.camera.close)
+    except Exception:
+        rig.close()
+        raise
+    return rig
+
+
+def _sim_env(spec: RigSpec):
+    os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must precede `import mujoco`
+    try:
+        from sgdapp.sim.env import SimConfig, SimEnv
+        from sgdapp.sim.tasks import TASKS
+    except Exception as exc:  # no MuJoCo / OpenGL
+        raise HardwareError(f"the MuJoCo stand-in cannot start: {exc}") from exc
+    if spec.task not in TASKS:
+        raise HardwareError(f"unknown task {spec.task!r}; known tasks: {', '.join(TASKS)}")
+    try:
+        return SimEnv(spec.task, SimConfig(width=spec.width, height=spec.height, realtime=spec.realtime,
+                                           region_scale=spec.region_scale))
+    except (ValueError, RuntimeError) as exc:
+        raise HardwareError(f"the MuJoCo stand-in cannot start: {exc}") from exc
+
+
+def _ur5e(spec: RigSpec) -> Robot:
+    try:
+        from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
+    except ImportError as exc:
+        raise HardwareError(f"the UR5e driver is not available in this build: {exc}") from exc
+    from sgdapp.drivers.interfaces import RobotError
+
+    cfg = UR5eConfig.for_ports(spec.ports, host=spec.host) if spec.ports is not None else UR5eConfig(host=spec.host)
+    try:
+        return UR5eRobot(cfg)
+    except (OSError, RobotError) as exc:
+        raise HardwareError(f"cannot connect to the UR5e at {spec.host}: {exc}") from exc
+
+
+def build_rig_or_exit(spec: RigSpec) -> Rig:
+    """`build_rig` for command functions: hardware problems become one-line CLI errors."""
+    try:
+        return build_rig(spec)
+    except HardwareError as exc:
+        raise CliError(str(exc)) from exc
+
+
+def reset_scene(env: Any, seed: int) -> None:
+    """`SimEnv.reset` without its first render (the screen's own thread renders, see ThreadSimCamera)."""
+    from dataclasses import replace
+
+    cfg = env.config
+    env.config = replace(cfg, render=False)
+    try:
+        env.reset(seed)
+    finally:
+        env.config = cfg
+
+
+class ThreadSimCamera:
+    """The stand-in's camera, rendered by whichever thread reads it.
+
+    An EGL context can be current in one thread only; the control thread of a screen does the
+    rendering, so the renderer is created lazily there (and again if another thread takes over).
+    """
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self._thread: int | None = None
+
+    @property
+    def info(self) -> CameraInfo:
+        return self.env.camera_info
+
+    def read(self) -> CameraFrame:
+        me = threading.get_ident()
+        if self._thread != me:
+            self.env._camera = None  # a renderer bound to another thread's context cannot be used here
+            self._thread = me
+        return self.env.camera.read(labels=self.env.config.labels)
+
+    def release(self) -> None:
+        """Free the renderer from the thread that owns it (call at the end of that thread)."""
+        if self._thread == threading.get_ident():
+            self.env.close()
+            self._thread = None
+
+    def close(self) -> None:
+        self.release()
+
+
+class MirroredSimCamera:
+    """A stand-in camera that renders a local copy of the scene with the real arm's joints.
+
+    Used with `--robot ur5e --camera sim` (the mock controller, a dry run without a RealSense):
+    the arm in the picture follows the controller's state; the objects are the local scene's.
+    """
+
+    def __init__(self, env: Any, robot: Robot) -> None:
+        self.env, self.robot = env, robot
+
+        self._cam = ThreadSimCamera(env)
+
+    @property
+    def info(self) -> CameraInfo:
+        return self.env.camera_info
+
+    def read(self) -> CameraFrame:
+        s = self.robot.state()
+        self.env.robot.reset_to(s.q, gripper=s.gripper)  # reset_to runs mj_forward
+        f = self._cam.read()
+        return CameraFrame(t=s.t, rgb=f.rgb, depth=f.depth, labels=f.labels)
+
+    def release(self) -> None:
+        self._cam.release()
+
+    def close(self) -> None:
+        self._cam.release()
+
+
+def home_pose(rig: Rig) -> np.ndarray:
+    """The pose the reset phase returns to: the stand-in's home, above the table's near half."""
+    from sgdapp.drivers.kinematics import UR5eKinematics
+    from sgdapp.sim.robot import HOME_Q
+
+    return UR5eKinematics().fk(HOME_Q)
+
+
+class RigSource:
+    """A 10 Hz `StepSource` over a rig: actions go through the motion streamer to the robot.
+
+    `halt()` (any thread) stops the arm before the next 2 ms cycle and ends the current step;
+    `cycles_after_halt` counts servo cycles issued after a halt was requested (always 0 or 1).
+    """
+
+    def __init__(self, rig: Rig, control_hz: float = 10.0, max_steps: int | None = None,
+                 box: WorkspaceBox = TABLE_BOX) -> None:
+        self.rig = rig
+        self.control_hz = control_hz
+        self._max_steps = max_steps
+        period = float(rig.robot.period)
+        self.streamer = MotionStreamer(StreamerConfig(period=period, box=box), rig.robot.state().tcp)
+        self.cycles_per_step = max(1, round(1.0 / (control_hz * period)))
+        self.steps = 0
+        self.halted = threading.Event()
+        self._halt_seen = False
+        self.cycles_after_halt = 0
+        self.gripper = 0.0
+        self.last_state: RobotState | None = None
+        self.warning = ""
+        if rig.kind == "sim" and rig.env is not None and rig.env.seed is None:
+            reset_scene(rig.env, 0)  # a fresh MuJoCo model is not at home until its first reset
+            self.streamer.reset(rig.robot.state().tcp)
+
+    @property
+    def camera_info(self) -> CameraInfo:
+        return self.rig.camera.info
+
+    @property
+    def max_steps(self) -> int:
+        if self._max_steps is not None:
+            return self._max_steps
+        return self.rig.env.time_limit_steps if self.rig.env is not None else 600
+
+    @property
+    def done(self) -> bool:
+        return self.steps >= self.max_steps or self.halted.is_set()
+
+    def halt(self) -> None:
+        self.halted.set()
+
+    def clear_halt(self) -> None:
+        self.halted.clear()
+        self._halt_seen = False
+
+    def reset(self, seed: int) -> Observation:
+        """New episode: the stand-in resets its scene; a real arm is driven home first."""
+        self.clear_halt()
+        self.steps = 0
+        if self.rig.env is not None and self.rig.kind == "sim":
+            reset_scene(self.rig.env, seed)
+        else:
+            self.go_home()
+        self.streamer.reset(self.rig.robot.state().tcp)
+        return self.observe()
+
+    def go_home(self, max_s: float = 10.0) -> None:
+        home = home_pose(self.rig)
+        self.streamer.reset(self.rig.robot.state().tcp)
+        self.streamer.set_target(home[:3, 3], tool_yaw(home))
+        self.rig.robot.set_gripper(0.0)
+        self.gripper = 0.0
+        for _ in range(int(max_s / self.rig.robot.period)):
+            if not self._cycle():
+                return
+            if self.streamer.finished:
+                break
+
+    def _cycle(self) -> bool:
+        """One control cycle; False once halted (the arm has been told to stop)."""
+        if self.halted.is_set():
+            if not self._halt_seen:
+                self._halt_seen = True
+                self.rig.robot.stop()
+                self.last_state = self.rig.robot.sync()
+                self.streamer.reset(self.last_state.tcp)
+            return False
+        self.rig.robot.servo_tcp(self.streamer.step())
+        self.last_state = self.rig.robot.sync()
+        if self.halted.is_set():
+            self.cycles_after_halt += 1
+        return True
+
+    def step(self, action: Action) -> Observation:
+        goal = actions_to_targets(self.streamer.target[:3], [action], self.streamer.config, self.streamer.target[3])[0]
+        self.streamer.set_target(goal[:3], goal[3])
+        self.gripper = float(np.clip(action.gripper, 0.0, 1.0))
+        self.rig.robot.set_gripper(self.gripper)
+        try:
+            for _ in range(self.cycles_per_step):
+                if not self._cycle():
+                    break
+        except UnreachableTargetError as exc:  # the arm was stopped; hold here and say why
+            self.warning = f"target out of reach, arm held: {exc}"
+            self.streamer.reset(self.rig.robot.state().tcp)
+        self.steps += 1
+        return self.observe()
+
+    def idle(self, action: Action) -> Observation:
+        """A step outside an episode (jogging, live view): not counted towards the time limit."""
+        obs = self.step(action)
+        self.steps -= 1
+        return obs
+
+    def observe(self) -> Observation:
+        s = self.rig.robot.state()
+        f = self.rig.camera.read()
+        cam = self.rig.camera.info
+        return Observation(t=s.t, rgb=f.rgb, depth=f.depth, K=cam.K, T_base_camera=cam.T_base_camera, q=s.q,
+                           tcp=s.tcp, gripper=s.gripper, h=s.h, labels=f.labels,
+                           extras={"qd": s.qd, "fingertips": s.fingertips})
+
+    def success(self) -> bool:
+        return bool(self.rig.env.success()) if self.rig.kind == "sim" and self.rig.env is not None else False

@@ -1,0 +1,165 @@
+"""Images in a terminal as half-block characters, and the maths to map clicks back to pixels.
+
+Each cell shows two pixels stacked: the upper half block takes the top pixel as foreground and
+the bottom pixel as background colour. This needs only a 24-bit colour terminal (no sixel or
+kitty protocol), works over ssh and renders identically under Textual's test pilot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from rich.segment import Segment
+from rich.style import Style
+from textual.geometry import Size
+from textual.strip import Strip
+from textual.widget import Widget
+
+UPPER_HALF = "\u2580"
+
+# Colours of object labels 1..N in overlays (0 = background stays unpainted).
+LABEL_COLOURS = np.array([[0, 0, 0], [255, 64, 64], [64, 160, 255], [255, 200, 0], [64, 220, 120],
+                          [220, 90, 255], [255, 140, 60], [0, 230, 230]], dtype=np.uint8)
+
+
+def depth_to_rgb(depth: np.ndarray, near: float | None = None, far: float | None = None) -> np.ndarray:
+    """Colour-map depth (metres) for display; invalid (0, non-finite) pixels are black."""
+    d = np.asarray(depth, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    if not valid.any():
+        return np.zeros((*d.shape, 3), np.uint8)
+    lo = float(np.percentile(d[valid], 1)) if near is None else near
+    hi = float(np.percentile(d[valid], 99)) if far is None else far
+    scaled = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+    grey = (255 * (1 - scaled)).astype(np.uint8)  # near is bright
+    bgr = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
+    out = bgr[..., ::-1].copy()
+    out[~valid] = 0
+    return out
+
+
+def overlay_labels(rgb: np.ndarray, labels: np.ndarray | None, alpha: float = 0.5,
+                   points: list[tuple[int, int, int]] | None = None) -> np.ndarray:
+    """Blend label colours over an image and mark click points (+ green, - red)."""
+    out = np.asarray(rgb, dtype=np.float32).copy()
+    if labels is not None and labels.shape == out.shape[:2]:
+        lab = np.asarray(labels)
+        m = lab > 0
+        colours = LABEL_COLOURS[np.clip(lab, 0, len(LABEL_COLOURS) - 1)].astype(np.float32)
+        out[m] = (1 - alpha) * out[m] + alpha * colours[m]
+    img = out.clip(0, 255).astype(np.uint8)
+    for x, y, positive in points or []:
+        colour = (0, 255, 0) if positive else (255, 0, 0)
+        cv2.drawMarker(img, (int(x), int(y)), colour, cv2.MARKER_CROSS, max(3, img.shape[1] // 30), 1)
+    return img
+
+
+@dataclass(frozen=True)
+class Fit:
+    """How an image of (h, w) pixels is drawn into a widget: scale and offset in cells."""
+
+    cols: int
+    rows: int
+    off_x: int
+    off_y: int
+    scale: float  # image pixels per drawn pixel (a cell is 1 x 2 drawn pixels)
+    width: int
+    height: int
+
+    def to_pixel(self, cx: int, cy: int, lower: bool = False) -> tuple[int, int] | None:
+        """Cell (cx, cy) in widget coordinates -> image pixel (x, y), or None if outside the image."""
+        x, y = cx - self.off_x, cy - self.off_y
+        if not (0 <= x < self.cols and 0 <= y < self.rows):
+            return None
+        px = int((x + 0.5) * self.scale)
+        py = int((2 * y + (1.5 if lower else 0.5)) * self.scale)
+        if not (0 <= px < self.width and 0 <= py < self.height):
+            return None
+        return px, py
+
+
+def fit_image(h: int, w: int, cells_w: int, cells_h: int) -> Fit:
+    """Largest aspect-preserving fit of an h x w image into cells_w x (2 * cells_h) drawn pixels."""
+    if h <= 0 or w <= 0 or cells_w <= 0 or cells_h <= 0:
+        return Fit(0, 0, 0, 0, 1.0, w, h)
+    scale = max(w / cells_w, h / (2 * cells_h))
+    cols = max(1, min(cells_w, int(w / scale)))
+    rows = max(1, min(cells_h, int(h / (2 * scale))))
+    return Fit(cols, rows, (cells_w - cols) // 2, (cells_h - rows) // 2, scale, w, h)
+
+
+def half_block_rows(img: np.ndarray, cols: int, rows: int) -> list[list[Segment]]:
+    """Resize to cols x 2*rows pixels and turn each row pair into half-block segments."""
+    small = cv2.resize(np.ascontiguousarray(img), (cols, 2 * rows), interpolation=cv2.INTER_AREA)
+    if small.ndim == 2:
+        small = np.repeat(small[..., None], 3, axis=2)
+    out = []
+    cache: dict[tuple, Style] = {}
+    q = (small // 8) * 8  # quantise a little so styles are shared between cells
+    for r in range(rows):
+        top, bot = q[2 * r], q[2 * r + 1]
+        segs = []
+        for c in range(cols):
+            key = (*top[c], *bot[c])
+            st = cache.get(key)
+            if st is None:
+                st = Style(color=f"rgb({key[0]},{key[1]},{key[2]})", bgcolor=f"rgb({key[3]},{key[4]},{key[5]})")
+                cache[key] = st
+            segs.append(Segment(UPPER_HALF, st))
+        out.append(segs)
+    return out
+
+
+class ImageView(Widget):
+    """Shows an RGB image scaled to the widget; `fit` maps mouse cells back to image pixels."""
+
+    DEFAULT_CSS = """
+    ImageView { width: 1fr; height: 1fr; min-width: 8; min-height: 4; }
+    """
+
+    def __init__(self, title: str = "", **kw) -> None:
+        super().__init__(**kw)
+        self.title = title
+        self._img: np.ndarray | None = None
+        self._rows: list[list[Segment]] = []
+        self._fit = Fit(0, 0, 0, 0, 1.0, 0, 0)
+        self._key: tuple = ()
+
+    @property
+    def image(self) -> np.ndarray | None:
+        return self._img
+
+    @property
+    def fit(self) -> Fit:
+        return self._fit
+
+    def set_image(self, img: np.ndarray | None) -> None:
+        self._img = None if img is None else np.asarray(img)
+        self._key = ()
+        self.refresh()
+
+    def _prepare(self, size: Size) -> None:
+        key = (size.width, size.height, id(self._img))
+        if key == self._key:
+            return
+        self._key = key
+        if self._img is None or self._img.size == 0:
+            self._rows, self._fit = [], Fit(0, 0, 0, 0, 1.0, 0, 0)
+            return
+        h, w = self._img.shape[:2]
+        self._fit = fit_image(h, w, size.width, size.height)
+        self._rows = half_block_rows(self._img, self._fit.cols, self._fit.rows) if self._fit.cols else []
+
+    def render_line(self, y: int) -> Strip:
+        size = self.size
+        self._prepare(size)
+        f = self._fit
+        r = y - f.off_y
+        if not self._rows or not 0 <= r < len(self._rows):
+            text = self.title if (y == 0 and self._img is None) else ""
+            return Strip([Segment(text.ljust(size.width)[: size.width])])
+        row = self._rows[r]
+        pad_r = size.width - f.off_x - len(row)
+        return Strip([Segment(" " * f.off_x), *row, Segment(" " * max(0, pad_r))])
