@@ -18,7 +18,8 @@ from sgdapp.app.errors import CliError
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("record", help="record demonstrations (RGB-D, robot state, actions) to MCAP",
                        description="Record N episodes into DATASET/episodes/*.mcap and its index.")
-    p.add_argument("--robot", default="sim", choices=["sim"], help="robot to record from (sim: the MuJoCo stand-in)")
+    p.add_argument("--robot", default="sim", choices=["sim", "ur5e"],
+                   help="robot to record from (sim: the MuJoCo stand-in; ur5e: interactive only)")
     p.add_argument("--teleop", default="expert", choices=["expert", "keyboard", "spacemouse"],
                    help="who operates the arm (expert: the scripted expert of the stand-in)")
     p.add_argument("--task", required=True, help="task name, e.g. pick-place")
@@ -36,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--note", default="", help="operator note stored with each episode")
     p.add_argument("--progress", action="store_true", help="print one line per recorded frame to stderr")
     p.add_argument("--json", action="store_true", help="print the recorded index entries as JSON")
+    from sgdapp.app.tui import record_cli
+
+    record_cli.add_args(p)  # the interactive recorder's flags (--host, --camera, ...)
     p.set_defaults(func=run)
 
 
@@ -51,9 +55,13 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--jpeg-quality must be in 1..100")
     if args.width < 16 or args.height < 16:
         raise CliError("--width and --height must be at least 16")
+    if not args.headless or args.robot != "sim":
+        from sgdapp.app.tui import record_cli
+
+        return record_cli.run(args)  # the interactive recorder (record screen)
     if args.teleop != "expert":
-        raise CliError(f"--teleop {args.teleop} needs the interactive recorder, which is not available in this "
-                       "build; use --teleop expert --headless")
+        raise CliError(f"--teleop {args.teleop} needs the interactive recorder: drop --headless "
+                       "(or use --teleop expert --headless)")
     if not args.headless:
         raise CliError("the interactive recorder is not available in this build; pass --headless")
     os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must precede `import mujoco`
