@@ -100,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pool", type=int, default=90, help="distinct stand-in frames to cycle through")
     ap.add_argument("--task", default="pick-place")
     ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--chunk-mb", type=float, default=WriterConfig.chunk_bytes / 2**20,
+                    help="close a chunk when it grows past this (MiB)")
+    ap.add_argument("--formats", default="jpeg,png", help="colour encodings to run, comma-separated")
     ap.add_argument("--out", type=Path, default=None, help="keep the recorded files here")
     args = ap.parse_args(argv)
     tmp = Path(args.out or tempfile.mkdtemp(prefix="sgdapp-bench-"))
@@ -110,14 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"stand-in rendered {len(pool)} frames at {args.width}x{args.height} "
           f"({1e3 * (time.perf_counter() - t0) / len(pool):.0f} ms/frame incl. physics)", file=sys.stderr)
     rows = []
-    for fmt in ("jpeg", "png"):
+    for fmt in args.formats.split(","):
         path = tmp / f"realtime_{fmt}.mcap"
         path.unlink(missing_ok=True)
-        cfg = WriterConfig(color_format=fmt, jpeg_quality=args.jpeg_quality)
+        cfg = WriterConfig(color_format=fmt, jpeg_quality=args.jpeg_quality,
+                           chunk_bytes=int(args.chunk_mb * 2**20))
         r = record_realtime(path, camera, pool, args.fps, args.seconds, cfg)
         rgb_rate, _ = decode_rate(path, rgb=True, repeats=1)
         depth_rate, _ = decode_rate(path, rgb=False, repeats=1)
-        rows.append((f"{args.width}x{args.height} @{args.fps:g} Hz, {args.seconds:g} s, colour {fmt}", r,
+        rows.append((f"{args.width}x{args.height} @{args.fps:g} Hz, {args.seconds:g} s, colour {fmt}, "
+                     f"chunks <= {args.chunk_mb:g} MiB", r,
                      depth_rate, rgb_rate))
 
     # Training decode rate at the policy's resolution, on a real stand-in episode.
@@ -142,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['mb_per_min']:.0f} | {dr:.0f} / {rr:.0f} |")
     print(f"| decode for training, 320x240 stand-in episode, {n_small} frames, median of 3 | | | | | | | "
           f"{d_rate:.0f} / {r_rate:.0f} |")
-    print(f"\nfiles in {tmp}", file=sys.stderr)
+    la = os.getloadavg()
+    print(f"\nmachine: {os.cpu_count()} CPUs, load average {la[0]:.1f} / {la[1]:.1f} / {la[2]:.1f} "
+          "(1/5/15 min) at the end; files in {tmp}".replace("{tmp}", str(tmp)))
     worst = max(r["dropped"] for _, r, _, _ in rows)
     return 0 if worst == 0 and d_rate >= 300 else 1
 

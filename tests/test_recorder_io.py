@@ -226,3 +226,29 @@ def test_camera_info_defines_the_resolution(tmp_path):
     with pytest.raises(RecorderError, match="frame 0: colour image is 32x24"):
         w.write(fake_obs(0, h=24, w=32))
     w.close()
+
+
+def test_writer_thread_failure_is_raised_with_the_file_name(tmp_path, monkeypatch):
+    """An I/O error on the writer thread (disk full) reaches the caller; earlier chunks stay readable."""
+    path = tmp_path / "ep.mcap"
+    w = EpisodeWriter(path, info(), WriterConfig(color_format="png", flush_interval_s=0.2))
+    for i in range(10):
+        w.write(fake_obs(i), fake_action(i))
+    while w._q.qsize():
+        time.sleep(0.01)
+    real = w._handle
+
+    def full_disk(item):
+        if item[0] == "step":
+            raise OSError(28, "No space left on device")
+        real(item)
+
+    monkeypatch.setattr(w, "_handle", full_disk)
+    w.write(fake_obs(10), fake_action(10))
+    deadline = time.monotonic() + 10
+    with pytest.raises(RecorderError, match=r"ep\.mcap: writing failed: .*No space left"):
+        while time.monotonic() < deadline:
+            w.write(fake_obs(11), fake_action(11))
+            time.sleep(0.02)
+    with EpisodeReader(path) as ep:
+        assert len(ep) == 10
