@@ -159,6 +159,7 @@ class MockURController:
         self._running = False
         self._thread: threading.Thread | None = None
         self.cycle_overruns = 0
+        self._lost_cycles = 0
         self.gripper = _GripperEmulator(backend)
         host, ports = self.config.host, self.config.ports
         self._servers = {
@@ -253,7 +254,10 @@ class MockURController:
             if delay > 0:
                 time.sleep(delay)
             elif delay < -period:
-                self.cycle_overruns += 1
+                # Late by more than a cycle: drop the lost cycles (a real controller never is).
+                lost = int(-delay / period)
+                self.cycle_overruns += lost
+                self._lost_cycles += lost
                 next_t = time.monotonic()
 
     def _cycle(self) -> None:
@@ -338,7 +342,8 @@ class MockURController:
         safety_bits = 1 | (4 if self.safety_mode == SAFETY_PROTECTIVE_STOP else 0)
         zeros6 = (0.0,) * 6
         dynamic: dict[str, object] = {
-            "timestamp": time.monotonic() - self._t0,
+            # Controller time advances by exactly one period per cycle, as on a real controller.
+            "timestamp": (self._tick + self._lost_cycles) * dt,
             "actual_q": tuple(st.q), "actual_qd": tuple(st.qd),
             "target_q": tuple(self._q_cmd), "target_qd": tuple(st.qd), "target_qdd": zeros6,
             "actual_TCP_pose": tuple(tcp_pose), "target_TCP_pose": tuple(tcp_pose),

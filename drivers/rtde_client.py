@@ -361,12 +361,16 @@ class RTDEClient:
                 raise RTDEConnectionError(f"RTDE connection lost: {exc}") from exc
             if not data:
                 raise RTDEConnectionError("controller closed the RTDE connection")
-            for pkt in self._parser.feed(data):
-                if pkt.ptype == reply_type:
-                    return pkt.payload
-                if pkt.ptype == rp.TEXT_MESSAGE:
-                    self._on_message(rp.unpack_text_message(pkt.payload))
-                # Data packages before our reply are stale stream leftovers: drop them.
+            try:
+                for pkt in self._parser.feed(data):
+                    if pkt.ptype == reply_type:
+                        return pkt.payload
+                    if pkt.ptype == rp.TEXT_MESSAGE:
+                        self._on_message(rp.unpack_text_message(pkt.payload))
+                    # Data packages before our reply are stale stream leftovers: drop them.
+            except rp.RTDEProtocolError as exc:
+                self._close_socket()
+                raise RTDEError(f"RTDE protocol error from the controller: {exc}") from exc
 
     def _close_socket(self) -> None:
         sock, self._sock = self._sock, None

@@ -15,7 +15,7 @@ import logging
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from sgdapp.drivers import urscript
@@ -83,6 +83,7 @@ class UR5eRobot:
                           if cfg.use_dashboard else None)
         self.gripper = (RobotiqGripper(RobotiqConfig(cfg.host, cfg.gripper_port, cfg.connect_timeout))
                         if cfg.use_gripper else None)
+        self._program = cfg.program
         self.period = 1.0 / cfg.program.frequency
         self._regs = cfg.program.registers
         self._inputs = -1
@@ -109,8 +110,10 @@ class UR5eRobot:
                     raise RobotError("the teach pendant is in Local mode: switch it to Remote Control")
             self.rtde.connect()
             self.period = 1.0 / self.rtde.frequency
-            if abs(self.rtde.frequency - self.config.program.frequency) > 1e-6:
-                log.info("controller runs at %.0f Hz; program frequency follows", self.rtde.frequency)
+            if abs(self.rtde.frequency - self._program.frequency) > 1e-6:
+                # The program's servo time must match the controller cycle (125 Hz on CB3).
+                log.info("controller runs at %.0f Hz; the control program follows", self.rtde.frequency)
+                self._program = replace(self._program, frequency=self.rtde.frequency)
             self._inputs = self.rtde.setup_inputs(self._regs.input_names())
             self.rtde.start()
             self._ensure_powered()
@@ -145,7 +148,7 @@ class UR5eRobot:
 
     def start_program(self) -> None:
         """Upload the control program and wait until it reports READY for our sequence number."""
-        text = urscript.render(self.config.program)
+        text = urscript.render(self._program)
         cfg = self.config
         try:
             with socket.create_connection((cfg.host, cfg.script_port), timeout=cfg.connect_timeout) as s:

@@ -130,7 +130,7 @@ def test_added_latency_delays_state(mock: MockURController) -> None:
         mock.faults.latency = 0.2
         time.sleep(0.3)
         ts = c.wait_for_update().timestamp
-        now = time.monotonic() - mock._t0
+        now = (mock._tick + mock._lost_cycles) * mock.period
         assert 0.15 < now - ts < 0.4
     finally:
         mock.faults.latency = 0.0
@@ -190,8 +190,19 @@ def test_ur_rtde_package_reads_our_mock() -> None:
     # ur-rtde's RTDEReceiveInterface has no port argument: it always dials 30004.
     if not _port_free(30004):
         pytest.skip("port 30004 is busy; ur-rtde's RTDEReceiveInterface cannot use another port")
-    arm = KinematicArm()
-    m = MockURController(arm, MockConfig(ports=MockPorts(30004, 0, 0, 0, 0, 0), powered=True)).start()
+    try:  # the MuJoCo stand-in when it is installed, else the kinematic arm
+        from sgdapp.sim.env import SimConfig, SimEnv
+
+        env = SimEnv("pick-place", SimConfig(render=False))
+        env.reset(0)
+        arm, ik = env.robot, env.kinematics.ik
+    except ImportError:
+        arm, ik = KinematicArm(), None
+    m = MockURController(arm, MockConfig(ports=MockPorts(30004, 0, 0, 0, 0, 0), powered=True), ik=ik)
+    try:
+        m.start()
+    except OSError as exc:
+        pytest.skip(f"port 30004 taken meanwhile: {exc}")
     try:
         # ur-rtde holds the GIL while it connects, so it must run in another process.
         proc = subprocess.run([sys.executable, "-c", UR_RTDE_CLIENT, str(m.ports.dashboard)],

@@ -167,3 +167,55 @@ def test_client_refused_protocol_version() -> None:
     finally:
         srv.close()
         t.join(timeout=2)
+
+
+def _streaming_server(junk: bytes) -> tuple[socket.socket, threading.Thread]:
+    """A well-behaved controller until streaming starts, then `junk` instead of data packages."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def run() -> None:
+        c, _ = srv.accept()
+        parser = rp.PacketParser()
+        with c:
+            c.settimeout(3)
+            try:
+                while True:
+                    data = c.recv(4096)
+                    if not data:
+                        return
+                    for pkt in parser.feed(data):
+                        if pkt.ptype == rp.REQUEST_PROTOCOL_VERSION:
+                            c.sendall(rp.pack_packet(pkt.ptype, b"\x01"))
+                        elif pkt.ptype == rp.GET_URCONTROL_VERSION:
+                            c.sendall(rp.pack_controller_version(5, 11, 1, 0))
+                        elif pkt.ptype == rp.CONTROL_PACKAGE_SETUP_OUTPUTS:
+                            _, names = rp.unpack_setup_outputs_request(pkt.payload)
+                            c.sendall(rp.pack_setup_reply(pkt.ptype, 1, [rp.OUTPUT_TYPES[n] for n in names]))
+                        elif pkt.ptype == rp.CONTROL_PACKAGE_START:
+                            c.sendall(rp.pack_packet(pkt.ptype, b"\x01") + junk)
+            except OSError:
+                return
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return srv, t
+
+
+@given(st.binary(min_size=3, max_size=120))
+@settings(max_examples=25, deadline=None)
+def test_client_stream_garbage_fails_cleanly(junk: bytes) -> None:
+    srv, t = _streaming_server(junk)
+    client = RTDEClient(RTDEConfig(port=srv.getsockname()[1], reply_timeout=1.0, stream_timeout=0.3))
+    try:
+        client.connect()
+        with pytest.raises(RTDEError):
+            client.start()  # waits for a first state package, which never comes intact
+            for _ in range(5):
+                client.wait_for_update(timeout=0.3)
+    finally:
+        client.close()
+        assert client._sock is None
+        srv.close()
+        t.join(timeout=3)
