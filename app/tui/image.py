@@ -68,16 +68,20 @@ class Fit:
     width: int
     height: int
 
-    def to_pixel(self, cx: int, cy: int, lower: bool = False) -> tuple[int, int] | None:
+    def to_pixel(self, cx: int, cy: int) -> tuple[int, int] | None:
         """Cell (cx, cy) in widget coordinates -> image pixel (x, y), or None if outside the image."""
         x, y = cx - self.off_x, cy - self.off_y
         if not (0 <= x < self.cols and 0 <= y < self.rows):
             return None
         px = int((x + 0.5) * self.scale)
-        py = int((2 * y + (1.5 if lower else 0.5)) * self.scale)
+        py = int((2 * y + 1) * self.scale)  # a cell covers two drawn pixels: take its centre
         if not (0 <= px < self.width and 0 <= py < self.height):
             return None
         return px, py
+
+    def to_cell(self, px: float, py: float) -> tuple[int, int]:
+        """Image pixel -> the widget cell that shows it (the inverse of to_pixel, for tests and markers)."""
+        return self.off_x + int(px / self.scale), self.off_y + int(py / (2 * self.scale))
 
 
 def fit_image(h: int, w: int, cells_w: int, cells_h: int) -> Fit:
