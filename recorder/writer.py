@@ -8,6 +8,7 @@ the count is logged, written to the file's metadata and returned in the report.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import logging
@@ -306,6 +307,8 @@ class EpisodeWriter:
                 self._maybe_flush(item[1])
             except BaseException as exc:  # disk full, encoder failure: stop writing, report it
                 self._error = exc
+                with contextlib.suppress(Exception):  # keep what is buffered; readers skip a half step
+                    self._mcap.flush()
             self._cpu += time.thread_time() - c0
 
     def _msg(self, topic: str, t: float, seq: int, data: bytes) -> None:
