@@ -1,0 +1,158 @@
+"""Checkpoint folders: safetensors weights, JSON config, normaliser statistics. Never pickle.
+
+Layout of a checkpoint directory:
+  config.json            PolicyConfig (model + SGP + diffusion + augmentation), format_version
+  model.safetensors      raw weights
+  ema.safetensors        EMA weights (what inference uses)
+  normalizer.safetensors min/max of h and actions
+  optimizer.safetensors  AdamW moments, torch RNG, epoch order   (for --resume)
+  trainer.json           step, train settings, optimizer param groups (for --resume)
+  manifest.json          written last: file names and sizes; its absence = partial checkpoint
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file as load_np
+from safetensors.numpy import save_file as save_np
+from safetensors.torch import load_file, save_file
+from sgdapp.policy.config import ConfigError, PolicyConfig
+from sgdapp.policy.errors import CheckpointError
+from sgdapp.policy.normalizer import Normalizer
+
+MANIFEST = "manifest.json"
+REQUIRED = ("config.json", "model.safetensors", "ema.safetensors", "normalizer.safetensors")
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _tensors(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
+
+
+def save_checkpoint(
+    directory: str | Path,
+    cfg: PolicyConfig,
+    model_state: Mapping[str, torch.Tensor],
+    ema_state: Mapping[str, torch.Tensor],
+    normalizer: Normalizer,
+    trainer: dict[str, Any] | None = None,
+    trainer_tensors: Mapping[str, torch.Tensor] | None = None,
+) -> Path:
+    """Write a checkpoint; the manifest goes last, so a crash leaves a detectably partial one."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    manifest = d / MANIFEST
+    if manifest.exists():
+        manifest.unlink()
+    files = {
+        "config.json": lambda p: p.write_text(cfg.to_json()),
+        "model.safetensors": lambda p: save_file(_tensors(model_state), str(p)),
+        "ema.safetensors": lambda p: save_file(_tensors(ema_state), str(p)),
+        "normalizer.safetensors": lambda p: save_np(
+            {k: np.ascontiguousarray(v, np.float32) for k, v in normalizer.state().items()}, str(p)
+        ),
+    }
+    if trainer is not None:
+        files["trainer.json"] = lambda p: p.write_text(json.dumps(trainer, indent=2))
+        files["optimizer.safetensors"] = lambda p: save_file(_tensors(trainer_tensors or {}), str(p))
+    for name, write in files.items():
+        _atomic_write(d / name, write)
+    sizes = {name: (d / name).stat().st_size for name in files}
+    _atomic_write(manifest, lambda p: p.write_text(json.dumps({"files": sizes}, indent=2)))
+    return d
+
+
+def check_checkpoint(directory: str | Path, need_trainer: bool = False) -> Path:
+    """Raise CheckpointError unless `directory` holds a complete checkpoint."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise CheckpointError(f"no checkpoint folder at {d}")
+    if not (d / MANIFEST).is_file():
+        raise CheckpointError(f"{d} is not a complete checkpoint (no {MANIFEST}: interrupted while saving?)")
+    try:
+        sizes = json.loads((d / MANIFEST).read_text())["files"]
+    except (ValueError, KeyError) as exc:
+        raise CheckpointError(f"{d}/{MANIFEST} is unreadable: {exc}") from exc
+    needed = list(REQUIRED) + (["trainer.json", "optimizer.safetensors"] if need_trainer else [])
+    for name in needed:
+        p = d / name
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint {d} lacks {name}")
+        if name in sizes and p.stat().st_size != sizes[name]:
+            raise CheckpointError(f"checkpoint {d}: {name} has the wrong size (partial or overwritten)")
+    return d
+
+
+def load_config(directory: str | Path) -> PolicyConfig:
+    d = check_checkpoint(directory)
+    try:
+        return PolicyConfig.from_json((d / "config.json").read_text())
+    except ConfigError as exc:
+        raise CheckpointError(f"checkpoint {d}: {exc}") from exc
+
+
+def load_weights(directory: str | Path, ema: bool = True) -> dict[str, torch.Tensor]:
+    d = check_checkpoint(directory)
+    name = "ema.safetensors" if ema else "model.safetensors"
+    try:
+        return load_file(str(d / name))
+    except Exception as exc:  # safetensors raises its own error types for corrupt files
+        raise CheckpointError(f"checkpoint {d}: cannot read {name}: {exc}") from exc
+
+
+def load_normalizer(directory: str | Path, cfg: PolicyConfig) -> Normalizer:
+    d = check_checkpoint(directory)
+    try:
+        return Normalizer.from_state(load_np(str(d / "normalizer.safetensors")), cfg.h_dim, cfg.action_dim)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {d}: bad normaliser statistics: {exc}") from exc
+
+
+def load_trainer(directory: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    d = check_checkpoint(directory, need_trainer=True)
+    try:
+        return json.loads((d / "trainer.json").read_text()), load_file(str(d / "optimizer.safetensors"))
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {d}: cannot read the training state: {exc}") from exc
+
+
+def load_model_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], where: str) -> None:
+    """load_state_dict with a readable error for a checkpoint that does not fit the config."""
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0:3]
+        raise CheckpointError(f"checkpoint {where}: weights do not match its config: {' '.join(first)}") from exc
+
+
+def optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+    """AdamW state as flat tensors plus JSON-able param groups."""
+    sd = opt.state_dict()
+    tensors = {}
+    for idx, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"opt.{idx}.{k}"] = v if isinstance(v, torch.Tensor) else torch.tensor(v)
+    return tensors, sd["param_groups"]
+
+
+def optimizer_from_tensors(
+    opt: torch.optim.Optimizer, tensors: Mapping[str, torch.Tensor], groups: list[dict[str, Any]]
+) -> None:
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in tensors.items():
+        if key.startswith("opt."):
+            _, idx, name = key.split(".", 2)
+            state.setdefault(int(idx), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": groups})

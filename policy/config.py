@@ -1,0 +1,214 @@
+"""Dataclass configs for SGP, the SGD model, augmentation and training.
+
+A `PolicyConfig` is everything needed to rebuild a trained policy: it is written to a
+checkpoint's `config.json` and read back with a format version check. Presets
+(`sgdapp.policy.presets`) are only different values of these fields, never code paths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+FORMAT_VERSION = 1
+"""Bumped whenever a checkpoint written by this code could not be rebuilt by older code."""
+
+Frame = Literal["gripper", "gripper-yaw", "base"]
+Sampling = Literal["category", "uniform"]
+RobotLabel = Literal["background", "category", "drop"]
+
+
+class ConfigError(ValueError):
+    """A config value is out of range, unknown or from an incompatible version."""
+
+
+@dataclass
+class SGPConfig:
+    """How one RGB-D observation becomes the policy's point cloud (Semantic Guided Perception)."""
+
+    frame: Frame = "gripper"
+    """`gripper`: points minus the gripper position, base axes (the paper); `gripper-yaw`: also
+    rotated into the gripper's yaw; `base`: the robot base frame (DP3)."""
+    sampling: Sampling = "category"
+    """`category`: equal share per present label, remainder to background; `uniform`: FPS (DP3)."""
+    n_points: int = 1024
+    fps_within_category: bool = False
+    """Farthest-point sampling inside each category instead of random choice."""
+    n_objects: int = 1
+    """Object labels 1..n_objects; the label feature is one-hot over 0..n_objects."""
+    robot_label: int = 255
+    robot_mode: RobotLabel = "background"
+    """What the sim's oracle robot label becomes. `background` matches the click-mask path,
+    which only has 0..N, so a policy trained on oracle labels deploys on clicked masks."""
+    crop_min: tuple[float, float, float] = (-1.0, -1.0, -1.0)
+    crop_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Workspace box in the reference frame (metres); points outside are dropped."""
+    min_depth: float = 0.05
+    max_depth: float = 3.0
+    """Depth readings outside this range (including 0 = no reading) are dropped."""
+
+    @property
+    def n_categories(self) -> int:
+        return self.n_objects + 1 + (1 if self.robot_mode == "category" else 0)
+
+    def validate(self) -> None:
+        _check(self.frame in ("gripper", "gripper-yaw", "base"), f"unknown frame {self.frame!r}")
+        _check(self.sampling in ("category", "uniform"), f"unknown sampling {self.sampling!r}")
+        _check(self.robot_mode in ("background", "category", "drop"), f"bad robot_mode {self.robot_mode!r}")
+        _check(self.n_points >= 8, "n_points must be at least 8")
+        _check(self.n_objects >= 0, "n_objects must be >= 0")
+        _check(self.robot_label > self.n_objects, "robot_label must be above the object labels")
+        _check(len(self.crop_min) == 3 and len(self.crop_max) == 3, "crop boxes are 3-D")
+        _check(all(a < b for a, b in zip(self.crop_min, self.crop_max, strict=True)), "crop_min < crop_max")
+        _check(0 <= self.min_depth < self.max_depth, "0 <= min_depth < max_depth")
+
+
+@dataclass
+class ModelConfig:
+    """Sizes of the SGD network: point encoder, h MLP and the FiLM temporal U-Net."""
+
+    encoder_dims: tuple[int, ...] = (64, 128, 256)
+    encoder_out: int = 64
+    encoder_layernorm: bool = True
+    h_dims: tuple[int, ...] = (64, 64)
+    down_dims: tuple[int, ...] = (128, 256)
+    kernel_size: int = 3
+    n_groups: int = 8
+    step_embed_dim: int = 128
+
+    def validate(self) -> None:
+        _check(len(self.encoder_dims) >= 1 and all(d > 0 for d in self.encoder_dims), "bad encoder_dims")
+        _check(len(self.down_dims) >= 1 and all(d > 0 for d in self.down_dims), "bad down_dims")
+        _check(self.kernel_size % 2 == 1, "kernel_size must be odd")
+        _check(all(d % self.n_groups == 0 for d in self.down_dims), "down_dims must divide by n_groups")
+
+
+@dataclass
+class DiffusionConfig:
+    """Sample-predicting DDPM training and DDIM inference (diffusers schedulers)."""
+
+    train_steps: int = 100
+    inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: Literal["sample", "epsilon"] = "sample"
+    clip_sample: bool = True
+
+    def validate(self) -> None:
+        _check(1 <= self.inference_steps <= self.train_steps, "1 <= inference_steps <= train_steps")
+        _check(self.prediction_type in ("sample", "epsilon"), "prediction_type is sample or epsilon")
+
+
+@dataclass
+class AugmentConfig:
+    """Spatially equivariant augmentation: a yaw about the current gripper position."""
+
+    yaw: bool = True
+    yaw_range: tuple[float, float] = (0.0, 6.283185307179586)
+    """Uniform yaw range in radians; the paper draws from [0, 2pi)."""
+    translate: float = 0.0
+    """Half-width (metres) of a uniform jitter of points and h together; 0 = off."""
+
+    def validate(self) -> None:
+        _check(self.yaw_range[0] <= self.yaw_range[1], "yaw_range must be (low, high)")
+        _check(self.translate >= 0, "translate must be >= 0")
+
+
+@dataclass
+class PolicyConfig:
+    """Everything that defines a policy: observation/action layout, SGP, model, diffusion."""
+
+    sgp: SGPConfig = field(default_factory=SGPConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    n_obs_steps: int = 2
+    horizon: int = 4
+    n_action_steps: int = 3
+    """Actions of a chunk to execute. The horizon starts at the current observation (not at
+    the oldest one, as in DP3's code), so any n_action_steps <= horizon can be executed; 3 of
+    4 matches what the paper's code really executed."""
+    use_delta_yaw: bool = False
+    """Append delta yaw as a fifth action column: [dx, dy, dz, gripper, dyaw]."""
+    h_dim: int = 9
+    preset: str = "sgd"
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def action_dim(self) -> int:
+        return 5 if self.use_delta_yaw else 4
+
+    def validate(self) -> PolicyConfig:
+        self.sgp.validate()
+        self.model.validate()
+        self.diffusion.validate()
+        self.augment.validate()
+        _check(self.n_obs_steps >= 1, "n_obs_steps >= 1")
+        _check(1 <= self.n_action_steps <= self.horizon, "1 <= n_action_steps <= horizon")
+        _check(self.h_dim == 9, "h is 9 numbers: TCP xyz and two fingertip xyz")
+        levels = len(self.model.down_dims) - 1
+        _check(self.horizon % (2**levels) == 0, f"horizon {self.horizon} must divide by 2**{levels}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        version = data.get("format_version")
+        if version != FORMAT_VERSION:
+            raise ConfigError(
+                f"checkpoint config has format_version {version!r}; this sgdapp reads {FORMAT_VERSION}"
+            )
+        try:
+            top = {k: v for k, v in data.items() if k not in ("sgp", "model", "diffusion", "augment")}
+            cfg = cls(
+                sgp=_build(SGPConfig, data.get("sgp", {})),
+                model=_build(ModelConfig, data.get("model", {})),
+                diffusion=_build(DiffusionConfig, data.get("diffusion", {})),
+                augment=_build(AugmentConfig, data.get("augment", {})),
+                **_checked_fields(cls, top, skip=("sgp", "model", "diffusion", "augment")),
+            )
+        except TypeError as exc:
+            raise ConfigError(f"config does not match this sgdapp: {exc}") from exc
+        return cfg.validate()
+
+    @classmethod
+    def from_json(cls, text: str) -> PolicyConfig:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"config is not valid JSON: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ConfigError("config JSON must be an object")
+        return cls.from_dict(data)
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+def _checked_fields(cls: type, data: dict[str, Any], skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(cls)} - set(skip)
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            value = data[f.name]
+            # JSON has no tuples; the dataclass defaults say which fields are tuples.
+            default = f.default if f.default is not dataclasses.MISSING else None
+            out[f.name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+    return out
+
+
+def _build(cls: type, data: dict[str, Any]) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{cls.__name__} must be a JSON object")
+    return cls(**_checked_fields(cls, data))

@@ -1,0 +1,206 @@
+"""Episodes (arrays) -> per-frame SGP clouds -> training samples of the policy.
+
+The per-frame clouds are the expensive part and depend only on the SGP settings, so they
+are computed once and can be cached on disk (`save_frames`/`load_frames`, plain .npz without
+pickle). Samples pair n_obs observation indices with a horizon of actions expressed in the
+reference frame of the current observation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from sgdapp.policy.augment import apply_transform, yaw_rotations
+from sgdapp.policy.config import AugmentConfig, PolicyConfig, SGPConfig
+from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
+from sgdapp.policy.normalizer import MinMax, Normalizer
+from sgdapp.policy.sgp import observation_cloud
+
+CACHE_VERSION = 1
+
+EPISODE_KEYS = ("depth", "K", "T_base_camera", "h", "action")
+"""Required keys of one episode's arrays (the recorder's `load_arrays` contract); `labels`
+and `delta_yaw` are optional."""
+
+
+@dataclass
+class Frames:
+    """Per-frame SGP results of all episodes, concatenated in time order."""
+
+    points: np.ndarray  # (F, N, 3) float32, reference frame
+    labels: np.ndarray  # (F, N) uint8 category
+    h: np.ndarray  # (F, 9) float32, reference frame
+    rotation: np.ndarray  # (F, 3, 3) float32, base-from-reference
+    action: np.ndarray  # (F, D) float32, base frame: [dx, dy, dz, gripper, (dyaw)]
+    episode_start: np.ndarray  # (E + 1,) int64 offsets into F
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_start) - 1
+
+
+def _episode_actions(ep: Mapping[str, np.ndarray], use_delta_yaw: bool) -> np.ndarray:
+    a = np.asarray(ep["action"], np.float32)
+    if a.ndim != 2 or a.shape[1] != 4:
+        raise PolicyInputError(f"action must be (T, 4) [dx, dy, dz, gripper], got {a.shape}")
+    if use_delta_yaw:
+        if ep.get("delta_yaw") is None:
+            raise PolicyInputError("the config uses delta yaw but an episode has no delta_yaw array")
+        a = np.concatenate([a, np.asarray(ep["delta_yaw"], np.float32).reshape(-1, 1)], axis=1)
+    return a
+
+
+def check_episode(ep: Mapping[str, np.ndarray], index: int) -> int:
+    """Validate one episode's arrays; returns its length T."""
+    missing = [k for k in EPISODE_KEYS if k not in ep or ep[k] is None]
+    if missing:
+        raise PolicyInputError(f"episode {index} lacks arrays {missing}")
+    T = len(ep["h"])
+    if T == 0:
+        raise PolicyInputError(f"episode {index} has no frames")
+    shapes = {"depth": np.shape(ep["depth"])[0], "T_base_camera": np.shape(ep["T_base_camera"])[0],
+              "action": np.shape(ep["action"])[0]}
+    if ep.get("labels") is not None:
+        shapes["labels"] = np.shape(ep["labels"])[0]
+    bad = {k: v for k, v in shapes.items() if v != T}
+    if bad:
+        raise PolicyInputError(f"episode {index}: arrays disagree on the number of frames ({T} h vs {bad})")
+    for key in ("h", "action"):
+        if not np.all(np.isfinite(ep[key])):
+            raise PolicyInputError(f"episode {index}: {key} contains NaN or inf")
+    return T
+
+
+def build_frames(
+    episodes: Sequence[Mapping[str, np.ndarray]],
+    cfg: PolicyConfig,
+    seed: int = 0,
+    progress=None,
+) -> Frames:
+    """Run SGP on every frame of every episode (deterministic for a seed)."""
+    if not episodes:
+        raise PolicyInputError("no episodes to train on")
+    rng = np.random.default_rng(seed)
+    pts, labs, hs, rots, acts, starts = [], [], [], [], [], [0]
+    lengths = [check_episode(ep, e) for e, ep in enumerate(episodes)]
+    total, done = sum(lengths), 0
+    for e, ep in enumerate(episodes):
+        T = lengths[e]
+        acts.append(_episode_actions(ep, cfg.use_delta_yaw))
+        labels = ep.get("labels")
+        K = np.asarray(ep["K"])
+        for t in range(T):
+            try:
+                c = observation_cloud(
+                    ep["depth"][t], None if labels is None else labels[t], K, ep["T_base_camera"][t], ep["h"][t],
+                    cfg.sgp, rng,
+                )
+            except EmptyCloudError as exc:
+                raise EmptyCloudError(f"episode {e}, frame {t}: {exc}") from exc
+            except PolicyInputError as exc:
+                raise PolicyInputError(f"episode {e}, frame {t}: {exc}") from exc
+            pts.append(c.points)
+            labs.append(c.labels.astype(np.uint8))
+            hs.append(c.h)
+            rots.append(c.rotation)
+            done += 1
+            if progress is not None:
+                progress(done, total)
+        starts.append(starts[-1] + T)
+    return Frames(
+        np.stack(pts), np.stack(labs), np.stack(hs), np.stack(rots), np.concatenate(acts),
+        np.asarray(starts, np.int64),
+    )
+
+
+@dataclass
+class Samples:
+    """Index tables of training samples: which frames are observed, which actions follow."""
+
+    obs_index: np.ndarray  # (S, n_obs) frame indices, the current one last
+    action: np.ndarray  # (S, H, D) float32 in the reference frame of the current observation
+
+
+def make_samples(frames: Frames, cfg: PolicyConfig) -> Samples:
+    """One sample per frame. Observations before the episode start repeat the first frame;
+    actions past its end are zero motion holding the last gripper command."""
+    obs, act = [], []
+    for e in range(frames.n_episodes):
+        s, end = int(frames.episode_start[e]), int(frames.episode_start[e + 1])
+        a = frames.action[s:end]
+        pad = np.zeros((cfg.horizon, a.shape[1]), np.float32)
+        pad[:, 3] = a[-1, 3]
+        a = np.concatenate([a, pad])
+        for t in range(end - s):
+            obs.append([s + max(t - k, 0) for k in reversed(range(cfg.n_obs_steps))])
+            window = a[t : t + cfg.horizon].copy()
+            R = frames.rotation[s + t]
+            window[:, :3] = window[:, :3] @ R  # base -> reference frame: R^T a
+            act.append(window)
+    return Samples(np.asarray(obs, np.int64), np.stack(act).astype(np.float32))
+
+
+def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angles: int = 24) -> Normalizer:
+    """Min-max statistics of h and actions over the data *as augmented*.
+
+    A yaw mixes x and y, so statistics of the raw data would squeeze a push along x into a
+    tiny y range; sweeping the yaw range makes [-1, 1] cover what training really sees.
+    """
+    h = torch.from_numpy(frames.h[samples.obs_index])  # (S, T, 9)
+    a = torch.from_numpy(samples.action)
+    if aug.yaw:
+        lo, hi = aug.yaw_range
+        angles = torch.linspace(lo, hi, n_angles)
+    else:
+        angles = torch.zeros(1)
+    hs, acts = [], []
+    empty = torch.zeros(h.shape[0], h.shape[1], 0, 3)
+    for ang in angles:
+        R = yaw_rotations(ang.expand(h.shape[0]))
+        _, h2, a2 = apply_transform(empty, h, a, R, h[:, -1, :3])
+        hs.append(h2.reshape(-1, 9))
+        acts.append(a2.reshape(-1, a.shape[-1]))
+    hn = MinMax.fit(torch.cat(hs).numpy())
+    if aug.translate > 0:
+        hn = MinMax(hn.low - aug.translate, hn.high + aug.translate)
+    return Normalizer(hn, MinMax.fit(torch.cat(acts).numpy()))
+
+
+def cache_key(sgp: SGPConfig, use_delta_yaw: bool, seed: int, episode_ids: Sequence[str]) -> str:
+    """A short hash of everything a cached Frames depends on."""
+    blob = json.dumps(
+        {"v": CACHE_VERSION, "sgp": asdict(sgp), "yaw": use_delta_yaw, "seed": seed, "episodes": list(episode_ids)},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def save_frames(frames: Frames, path: Path) -> None:
+    """Write atomically (a crash never leaves a half cache under the final name)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **asdict(frames))
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load_frames(path: Path) -> Frames | None:
+    """The cached Frames, or None if missing or unreadable (then it is rebuilt)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return Frames(**{k: z[k] for k in Frames.__dataclass_fields__})
+    except (OSError, KeyError, ValueError):
+        return None

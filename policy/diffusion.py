@@ -1,0 +1,85 @@
+"""SGD: observation encoders + FiLM temporal U-Net, trained as a sample-predicting diffusion model.
+
+The noise schedules come from `diffusers` (DDPM for training, DDIM for inference); this
+module only wires them to the network.
+"""
+
+from __future__ import annotations
+
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+from sgdapp.policy.config import PolicyConfig
+from sgdapp.policy.encoder import HEncoder, PointEncoder
+from sgdapp.policy.unet import TemporalUNet
+from torch import nn
+
+
+def _scheduler_kwargs(cfg: PolicyConfig) -> dict:
+    d = cfg.diffusion
+    return {
+        "num_train_timesteps": d.train_steps,
+        "beta_schedule": d.beta_schedule,
+        "clip_sample": d.clip_sample,
+        "prediction_type": d.prediction_type,
+    }
+
+
+class SGDModel(nn.Module):
+    """Point cloud + h history -> condition; condition + noisy actions -> denoised actions.
+
+    All tensors here are normalised: h and actions in [-1, 1], points in reference-frame metres.
+    """
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        m = cfg.model
+        self.points = PointEncoder(cfg.sgp.n_categories, m.encoder_dims, m.encoder_out, m.encoder_layernorm)
+        self.h = HEncoder(cfg.h_dim, m.h_dims)
+        cond_dim = cfg.n_obs_steps * (m.encoder_out + m.h_dims[-1])
+        self.unet = TemporalUNet(cfg.action_dim, cond_dim, m.down_dims, m.kernel_size, m.n_groups, m.step_embed_dim)
+        self.train_scheduler = DDPMScheduler(**_scheduler_kwargs(cfg))
+        self.infer_scheduler = DDIMScheduler(**_scheduler_kwargs(cfg), set_alpha_to_one=True)
+
+    def condition(self, points: torch.Tensor, labels: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """points (B,T,N,3), labels (B,T,N), h (B,T,9) -> (B, T*(enc_out+h_out))."""
+        b = points.shape[0]
+        feat = torch.cat([self.points(points, labels), self.h(h)], dim=-1)
+        return feat.reshape(b, -1)
+
+    def loss(
+        self,
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        h: torch.Tensor,
+        action: torch.Tensor,
+        generator: torch.Generator,
+    ) -> torch.Tensor:
+        """Denoising loss (MSE on the sample or the noise, per cfg) of a normalised batch."""
+        b, dev = action.shape[0], action.device
+        cond = self.condition(points, labels, h)
+        noise = torch.randn(action.shape, generator=generator, device=generator.device).to(dev)
+        steps = torch.randint(0, self.cfg.diffusion.train_steps, (b,), generator=generator, device=generator.device)
+        steps = steps.to(dev)
+        noisy = self.train_scheduler.add_noise(action, noise, steps)
+        pred = self.unet(noisy, steps, cond)
+        target = action if self.cfg.diffusion.prediction_type == "sample" else noise
+        return torch.mean((pred - target) ** 2)
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """DDIM sampling from noise (drawn from `generator`) -> normalised actions (B, H, D)."""
+        b, dev = cond.shape[0], cond.device
+        shape = (b, self.cfg.horizon, self.cfg.action_dim)
+        x = torch.randn(shape, generator=generator, device=generator.device).to(dev)
+        sched = self.infer_scheduler
+        sched.set_timesteps(self.cfg.diffusion.inference_steps)
+        for t in sched.timesteps:
+            out = self.unet(x, t.expand(b).to(dev), cond)
+            x = sched.step(out, t, x).prev_sample
+        return x
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

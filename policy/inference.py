@@ -1,0 +1,92 @@
+"""Inference: `Policy.from_checkpoint(dir)`, `reset()`, `act(history) -> action chunk`.
+
+`act` runs the same SGP function as training on each observation, so a deployed policy
+sees exactly what it was trained on. Any problem (bad shapes, NaN, an empty cloud, a
+non-finite prediction) raises a PolicyError and no action is returned.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from sgdapp.policy import checkpoint as ckpt
+from sgdapp.policy.config import PolicyConfig
+from sgdapp.policy.diffusion import SGDModel
+from sgdapp.policy.errors import PolicyError, PolicyInputError
+from sgdapp.policy.normalizer import Normalizer
+from sgdapp.policy.sgp import Cloud, observation_cloud
+from sgdapp.policy.train import resolve_device
+
+Observation = Mapping[str, np.ndarray]
+"""One step: depth (H,W) metres, labels (H,W) int or None, K (3,3), T_base_camera (4,4), h (9,)."""
+
+
+class Policy:
+    """A trained SGD policy. Not thread-safe; one instance per control loop."""
+
+    def __init__(self, cfg: PolicyConfig, model: SGDModel, normalizer: Normalizer, device: torch.device, seed: int = 0):
+        self.cfg, self.model, self.normalizer, self.device = cfg, model.eval(), normalizer, device
+        self.seed = seed
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(
+        cls, directory: str | Path, device: str = "auto", ema: bool = True, seed: int = 0
+    ) -> Policy:
+        """Load a checkpoint folder (EMA weights by default). Raises CheckpointError."""
+        cfg = ckpt.load_config(directory)
+        dev = resolve_device(device)
+        model = SGDModel(cfg)
+        ckpt.load_model_state(model, ckpt.load_weights(directory, ema=ema), str(directory))
+        return cls(cfg, model.to(dev), ckpt.load_normalizer(directory, cfg), dev, seed)
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return ("dx", "dy", "dz", "gripper", "dyaw")[: self.cfg.action_dim]
+
+    def reset(self) -> None:
+        """Start of an episode: the same seed gives the same actions for the same observations."""
+        self.rng = np.random.default_rng(self.seed)
+        self.gen = torch.Generator().manual_seed(self.seed)
+
+    def clouds(self, history: Sequence[Observation]) -> list[Cloud]:
+        """SGP clouds of the last n_obs observations, the oldest repeated to pad a short history."""
+        if not history:
+            raise PolicyInputError("act() needs at least one observation")
+        hist = list(history)[-self.cfg.n_obs_steps :]
+        hist = [hist[0]] * (self.cfg.n_obs_steps - len(hist)) + hist
+        out = []
+        for obs in hist:
+            missing = [k for k in ("depth", "K", "T_base_camera", "h") if obs.get(k) is None]
+            if missing:
+                raise PolicyInputError(f"observation lacks {missing}")
+            out.append(
+                observation_cloud(
+                    obs["depth"], obs.get("labels"), obs["K"], obs["T_base_camera"], obs["h"], self.cfg.sgp, self.rng
+                )
+            )
+        return out
+
+    @torch.no_grad()
+    def predict(self, history: Sequence[Observation]) -> np.ndarray:
+        """The whole predicted horizon (H, action_dim), base frame: [dx, dy, dz, gripper, (dyaw)]."""
+        clouds = self.clouds(history)
+        dev = self.device
+        pts = torch.from_numpy(np.stack([c.points for c in clouds]))[None].to(dev)
+        lab = torch.from_numpy(np.stack([c.labels for c in clouds]))[None].to(dev)
+        h = self.normalizer.h.normalize(torch.from_numpy(np.stack([c.h for c in clouds]))[None].to(dev))
+        cond = self.model.condition(pts, lab, h)
+        act = self.normalizer.action.unnormalize(self.model.sample(cond, self.gen))[0].cpu().numpy()
+        act = act.astype(np.float64)
+        act[:, :3] = act[:, :3] @ clouds[-1].rotation.T.astype(np.float64)  # reference -> base frame
+        if not np.all(np.isfinite(act)):
+            raise PolicyError("the policy produced a non-finite action; refusing to act")
+        act[:, 3] = np.clip(act[:, 3], 0.0, 1.0)
+        return act
+
+    def act(self, history: Sequence[Observation]) -> np.ndarray:
+        """The actions to execute now: the first n_action_steps of the horizon, (n, action_dim)."""
+        return self.predict(history)[: self.cfg.n_action_steps]

@@ -1,0 +1,55 @@
+"""Named configs: the paper's method, the DP3 baseline and the single ablations, and model sizes.
+
+A method preset changes only SGP frame/sampling and augmentation; a size changes only the
+network and the point count. Both are plain field values applied to a `PolicyConfig`.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from sgdapp.policy.config import ConfigError, PolicyConfig
+
+METHOD_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "sgd": {"sgp": {"frame": "gripper", "sampling": "category"}, "augment": {"yaw": True}},
+    "dp3": {"sgp": {"frame": "base", "sampling": "uniform"}, "augment": {"yaw": False}},
+    "no-cat": {"sgp": {"frame": "gripper", "sampling": "uniform"}, "augment": {"yaw": True}},
+    "base-frame": {"sgp": {"frame": "base", "sampling": "category"}, "augment": {"yaw": True}},
+    "no-aug": {"sgp": {"frame": "gripper", "sampling": "category"}, "augment": {"yaw": False}},
+}
+"""The paper (`sgd`), the DP3 baseline and the paper's single ablations."""
+
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "small": {
+        "model": {"encoder_dims": (64, 128, 256), "down_dims": (128, 256), "kernel_size": 3},
+        "sgp": {"n_points": 512},
+    },
+    "paper": {
+        "model": {"encoder_dims": (64, 128, 256), "down_dims": (512, 1024, 2048), "kernel_size": 5},
+        "sgp": {"n_points": 1024},
+    },
+}
+"""`small` is the CPU default (see benchmarks/policy.py); `paper` is DP3's 255M network."""
+
+DEFAULT_PRESET = "sgd"
+DEFAULT_SIZE = "small"
+
+
+def make_config(preset: str = DEFAULT_PRESET, size: str = DEFAULT_SIZE, **top: Any) -> PolicyConfig:
+    """A validated PolicyConfig for a method preset and a size, plus top-level overrides."""
+    if preset not in METHOD_PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(METHOD_PRESETS)}")
+    if size not in SIZES:
+        raise ConfigError(f"unknown size {size!r}; choose from {', '.join(SIZES)}")
+    cfg = PolicyConfig(preset=preset)
+    for overrides in (SIZES[size], METHOD_PRESETS[preset]):
+        for section, values in overrides.items():
+            target = getattr(cfg, section)
+            for key, value in values.items():
+                setattr(target, key, copy.copy(value))
+    for key, value in top.items():
+        if not hasattr(cfg, key):
+            raise ConfigError(f"unknown config field {key!r}")
+        setattr(cfg, key, value)
+    return cfg.validate()

@@ -1,0 +1,146 @@
+"""SGP: one observation's arrays -> the policy's task-focused point cloud.
+
+`observation_cloud` is the single function that both training (through the cache) and
+`Policy.act` use, so the two can never disagree on frames, crops or sampling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sgdapp.policy.config import SGPConfig
+from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
+from sgdapp.policy.pointcloud import backproject, fps_indices, random_indices
+
+
+@dataclass
+class Cloud:
+    """A sampled cloud in the reference frame, with the frame that produced it."""
+
+    points: np.ndarray
+    """(N, 3) float32 xyz in the reference frame."""
+    labels: np.ndarray
+    """(N,) int64 category index in 0..n_categories-1."""
+    h: np.ndarray
+    """(9,) float32 TCP and fingertips in the reference frame."""
+    rotation: np.ndarray
+    """(3, 3) base-from-reference rotation (identity unless frame is gripper-yaw)."""
+    origin: np.ndarray
+    """(3,) reference origin in the base frame."""
+
+
+def gripper_yaw(h: np.ndarray) -> float:
+    """Yaw of the finger-closing direction (fingertip 1 -> 2) projected on the base xy plane."""
+    v = np.asarray(h[6:9], np.float64) - np.asarray(h[3:6], np.float64)
+    if np.hypot(v[0], v[1]) < 1e-6:
+        raise PolicyInputError("gripper-yaw frame needs distinct fingertips in h; they coincide in xy")
+    return float(np.arctan2(v[1], v[0]))
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)
+
+
+def reference_frame(h: np.ndarray, frame: str) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation, origin) of the reference frame in the base frame, from the 9-D h."""
+    if frame == "base":
+        return np.eye(3, dtype=np.float32), np.zeros(3, np.float32)
+    origin = np.asarray(h[:3], np.float32)
+    if frame == "gripper":
+        return np.eye(3, dtype=np.float32), origin
+    if frame == "gripper-yaw":
+        return yaw_matrix(gripper_yaw(h)), origin
+    raise ValueError(f"unknown frame {frame!r}")
+
+
+def to_reference(points: np.ndarray, rotation: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Base-frame points (..., 3) into the reference frame: R^T (p - o)."""
+    return ((points - origin) @ rotation).astype(np.float32, copy=False)
+
+
+def map_labels(raw: np.ndarray, cfg: SGPConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Raw label image values -> category indices, plus a keep mask (robot_mode 'drop')."""
+    raw = raw.astype(np.int64, copy=False)
+    robot = raw == cfg.robot_label
+    bad = (raw < 0) | ((raw > cfg.n_objects) & ~robot)
+    if bad.any():
+        vals = np.unique(raw[bad])[:5].tolist()
+        raise PolicyInputError(
+            f"labels {vals} are outside 0..{cfg.n_objects} (and robot {cfg.robot_label}); "
+            "the policy was configured for that many objects"
+        )
+    out = raw.copy()
+    keep = np.ones(len(raw), bool)
+    if cfg.robot_mode == "background":
+        out[robot] = 0
+    elif cfg.robot_mode == "category":
+        out[robot] = cfg.n_objects + 1
+    else:
+        keep = ~robot
+    return out, keep
+
+
+def sample_indices(points: np.ndarray, cats: np.ndarray, cfg: SGPConfig, rng: np.random.Generator) -> np.ndarray:
+    """Indices of cfg.n_points points: category-balanced or farthest-point (uniform)."""
+    n = cfg.n_points
+    if cfg.sampling == "uniform":
+        return fps_indices(points, n, rng)
+    present = np.unique(cats)
+    share = n // len(present)
+    extra = n - share * len(present)
+    # The remainder goes to background (category 0), or the first present category without it.
+    extra_to = 0 if present[0] == 0 else int(present[0])
+    out = []
+    for c in present:
+        members = np.flatnonzero(cats == c)
+        k = share + (extra if c == extra_to else 0)
+        pick = fps_indices(points[members], k, rng) if cfg.fps_within_category else random_indices(len(members), k, rng)
+        out.append(members[pick])
+    return np.concatenate(out)
+
+
+def check_finite(name: str, a: np.ndarray) -> None:
+    if not np.all(np.isfinite(a)):
+        raise PolicyInputError(f"{name} contains NaN or inf (use depth 0 for 'no reading')")
+
+
+def observation_cloud(
+    depth: np.ndarray,
+    labels: np.ndarray | None,
+    K: np.ndarray,
+    T_base_camera: np.ndarray,
+    h: np.ndarray,
+    cfg: SGPConfig,
+    rng: np.random.Generator,
+) -> Cloud:
+    """The SGP cloud of one observation, in the configured reference frame.
+
+    Raises EmptyCloudError when no valid point survives the depth range and the crop, and
+    ValueError for malformed or non-finite inputs.
+    """
+    depth = np.asarray(depth)
+    K = np.asarray(K, np.float64)
+    T_base_camera = np.asarray(T_base_camera, np.float64)
+    h = np.asarray(h, np.float32).reshape(-1)
+    if h.shape != (9,):
+        raise PolicyInputError(f"h must have 9 numbers (TCP xyz, two fingertips xyz), got {h.shape}")
+    for name, a in (("depth", depth), ("K", K), ("T_base_camera", T_base_camera), ("h", h)):
+        check_finite(name, a)
+    pts, raw = backproject(depth, K, T_base_camera, labels, cfg.min_depth, cfg.max_depth)
+    cats, keep = map_labels(raw, cfg)
+    rotation, origin = reference_frame(h, cfg.frame)
+    pts = to_reference(pts, rotation, origin)
+    lo = np.asarray(cfg.crop_min, np.float32)
+    hi = np.asarray(cfg.crop_max, np.float32)
+    keep &= np.all((pts >= lo) & (pts <= hi), axis=1)
+    pts, cats = pts[keep], cats[keep]
+    if len(pts) == 0:
+        raise EmptyCloudError(
+            "the point cloud is empty after the depth range and the workspace crop "
+            "(camera blocked, no depth, or a crop box that misses the scene)"
+        )
+    idx = sample_indices(pts, cats, cfg, rng)
+    h_ref = to_reference(h.reshape(3, 3), rotation, origin).reshape(9)
+    return Cloud(pts[idx], cats[idx].astype(np.int64), h_ref, rotation, origin)

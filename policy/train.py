@@ -1,0 +1,241 @@
+"""Training loop: AdamW, cosine schedule with warm-up, EMA, periodic checkpoints, resume.
+
+Works on arrays only (`Frames` + `Samples` from sgdapp.policy.data). Deterministic on a
+CPU for a seed: weights are initialised from `torch.manual_seed(seed)` and every random draw
+of the loop (epoch order, augmentation, noise, diffusion steps) comes from one CPU generator
+whose state is saved with the checkpoint, so a resumed run continues the same sequence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from sgdapp.policy import checkpoint as ckpt
+from sgdapp.policy.augment import augment
+from sgdapp.policy.config import PolicyConfig
+from sgdapp.policy.data import Frames, Samples, fit_normalizer
+from sgdapp.policy.diffusion import SGDModel
+from sgdapp.policy.errors import CheckpointError, PolicyError
+from sgdapp.policy.normalizer import Normalizer
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (not needed to rebuild the policy, so kept apart from PolicyConfig)."""
+
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup_steps: int = 500
+    """Linear warm-up, capped at a tenth of the run so short runs still train."""
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    checkpoint_every: int = 500
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    """torch CPU threads; None = all cores (training batches are large enough to scale)."""
+
+    def validate(self) -> TrainConfig:
+        if self.steps < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise PolicyError("steps, batch size and learning rate must be positive")
+        return self
+
+
+def resolve_device(name: str) -> torch.device:
+    """`auto` picks CUDA when present; asking for CUDA without one is an error, not a fallback."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise PolicyError("--device cuda was asked for but torch sees no CUDA device")
+    if name not in ("cpu", "cuda"):
+        raise PolicyError(f"unknown device {name!r} (auto, cpu or cuda)")
+    return torch.device(name)
+
+
+def _adamw_impl(device: torch.device) -> dict[str, bool]:
+    """The fused AdamW kernel: on a CPU the default per-tensor loop costs ~15% of a small step."""
+    return {"fused": True}
+
+
+def lr_factor(step: int, total: int, warmup: int) -> float:
+    """Linear warm-up then cosine decay to 0 (the schedule of DP3/Diffusion Policy)."""
+    warmup = min(warmup, max(total // 10, 1))
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
+class EMA:
+    """Exponential moving average of the weights with the warm-up decay 1 - (1 + step)^-power."""
+
+    def __init__(self, model: torch.nn.Module, power: float, max_decay: float):
+        self.params = [p.detach().clone() for p in model.parameters()]
+        self.names = [n for n, _ in model.named_parameters()]
+        self.power, self.max_decay = power, max_decay
+
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        decay = min(self.max_decay, max(0.0, 1.0 - (1.0 + step) ** -self.power))
+        with torch.no_grad():
+            torch._foreach_lerp_(self.params, [p.detach() for p in model.parameters()], 1.0 - decay)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return dict(zip(self.names, self.params, strict=True))
+
+    def load(self, state: dict[str, torch.Tensor]) -> None:
+        for p, n in zip(self.params, self.names, strict=True):
+            p.copy_(state[n])
+
+
+@dataclass
+class Progress:
+    step: int
+    total: int
+    loss: float
+    steps_per_s: float
+    eta_s: float
+
+
+class Trainer:
+    """Owns model, optimiser, EMA and data tensors; `run()` trains to `train.steps`."""
+
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        train: TrainConfig,
+        frames: Frames,
+        samples: Samples,
+        out_dir: str | Path,
+        normalizer: Normalizer | None = None,
+    ):
+        self.cfg, self.train = cfg.validate(), train.validate()
+        self.out_dir = Path(out_dir)
+        self.device = resolve_device(train.device)
+        if train.threads:
+            torch.set_num_threads(train.threads)
+        if len(samples.obs_index) == 0:
+            raise PolicyError("no training samples")
+        if int(frames.labels.max(initial=0)) >= cfg.sgp.n_categories:
+            raise PolicyError("frame labels exceed the config's categories: rebuild the point-cloud cache")
+        self.normalizer = normalizer or fit_normalizer(frames, samples, cfg.augment)
+        torch.manual_seed(train.seed)
+        self.model = SGDModel(cfg).to(self.device)
+        self.ema = EMA(self.model, train.ema_power, train.ema_max_decay)
+        self.opt = torch.optim.AdamW(
+            self.model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay,
+            **_adamw_impl(self.device),
+        )
+        self.gen = torch.Generator().manual_seed(train.seed)
+        dev = self.device
+        self.points = torch.from_numpy(frames.points).to(dev)
+        self.labels = torch.from_numpy(frames.labels.astype("int64")).to(dev)
+        self.h = torch.from_numpy(frames.h).to(dev)
+        self.obs_index = torch.from_numpy(samples.obs_index).to(dev)
+        self.action = torch.from_numpy(samples.action).to(dev)
+        self.step = 0
+        self.order = torch.randperm(len(samples.obs_index), generator=self.gen)
+        self.pos = 0
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.obs_index)
+
+    def steps_per_epoch(self) -> int:
+        return math.ceil(self.n_samples / self.train.batch_size)
+
+    def next_batch(self) -> torch.Tensor:
+        """Sample indices of the next batch: shuffled epochs, a new order each epoch."""
+        b = self.train.batch_size
+        if self.pos + b > len(self.order):
+            rest = self.order[self.pos :]
+            self.order = torch.randperm(self.n_samples, generator=self.gen)
+            self.pos = b - len(rest)
+            return torch.cat([rest, self.order[: self.pos]]).to(self.device)
+        idx = self.order[self.pos : self.pos + b]
+        self.pos += b
+        return idx.to(self.device)
+
+    def batch_tensors(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Gather, augment (metric space) and normalise one batch."""
+        obs = self.obs_index[idx]
+        pts, lab, h, act = self.points[obs], self.labels[obs], self.h[obs], self.action[idx]
+        pts, h, act = augment(pts, h, act, self.cfg.augment, self.gen)
+        return pts, lab, self.normalizer.h.normalize(h), self.normalizer.action.normalize(act)
+
+    def train_step(self) -> float:
+        for g in self.opt.param_groups:
+            g["lr"] = self.train.lr * lr_factor(self.step, self.train.steps, self.train.warmup_steps)
+        self.model.train()
+        pts, lab, h, act = self.batch_tensors(self.next_batch())
+        loss = self.model.loss(pts, lab, h, act, self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.ema.update(self.model, self.step)
+        self.step += 1
+        return float(loss.detach())
+
+    def run(
+        self, callback: Callable[[Progress], None] | None = None, every: int = 10, stop_at: int | None = None
+    ) -> list[float]:
+        """Train to `train.steps` (or pause at `stop_at`, same schedule), checkpointing every
+        `checkpoint_every` steps and at the end."""
+        losses: list[float] = []
+        t0, s0 = time.perf_counter(), self.step
+        end = self.train.steps if stop_at is None else min(stop_at, self.train.steps)
+        while self.step < end:
+            loss = self.train_step()
+            if not math.isfinite(loss):
+                raise PolicyError(f"training diverged: loss is {loss} at step {self.step}")
+            losses.append(loss)
+            if self.train.checkpoint_every and self.step % self.train.checkpoint_every == 0:
+                self.save()
+            if callback is not None and (self.step % every == 0 or self.step == self.train.steps):
+                dt = time.perf_counter() - t0
+                rate = (self.step - s0) / dt if dt > 0 else 0.0
+                eta = (self.train.steps - self.step) / rate if rate > 0 else float("inf")
+                recent = losses[-every:]
+                callback(Progress(self.step, self.train.steps, sum(recent) / len(recent), rate, eta))
+        self.save()
+        return losses
+
+    def save(self) -> Path:
+        tensors, groups = ckpt.optimizer_to_tensors(self.opt)
+        tensors["rng.torch"] = self.gen.get_state()
+        tensors["data.order"] = self.order
+        trainer = {
+            "step": self.step,
+            "pos": self.pos,
+            "param_groups": groups,
+            "train": dataclasses.asdict(self.train),
+        }
+        return ckpt.save_checkpoint(
+            self.out_dir, self.cfg, self.model.state_dict(), self.ema.state_dict(), self.normalizer,
+            trainer, tensors,
+        )
+
+    def resume(self, directory: str | Path | None = None) -> None:
+        """Continue from a checkpoint written by `save()` (same config, same data)."""
+        d = Path(directory or self.out_dir)
+        saved = ckpt.load_config(d)
+        if saved.to_dict() != self.cfg.to_dict():
+            raise CheckpointError(f"checkpoint {d} was trained with a different config; cannot resume")
+        trainer, tensors = ckpt.load_trainer(d)
+        ckpt.load_model_state(self.model, ckpt.load_weights(d, ema=False), str(d))
+        self.ema.load(ckpt.load_weights(d, ema=True))
+        self.normalizer = ckpt.load_normalizer(d, self.cfg)
+        ckpt.optimizer_from_tensors(self.opt, tensors, trainer["param_groups"])
+        self.gen.set_state(tensors["rng.torch"])
+        self.order = tensors["data.order"].to(torch.int64)
+        if len(self.order) != self.n_samples:
+            raise CheckpointError(f"checkpoint {d} was trained on a different number of samples; cannot resume")
+        self.step, self.pos = int(trainer["step"]), int(trainer["pos"])

@@ -1,0 +1,120 @@
+"""FiLM-conditioned 1-D temporal U-Net over the action sequence (the DP3/Diffusion Policy shape).
+
+Its depth is len(down_dims): each level but the last halves the horizon, so a horizon of 4
+with two levels runs at lengths 4 and 2. Three levels would reach length 1, where torch's CPU
+convolutions are slow and a kernel sees almost only padding.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+
+
+class StepEmbedding(nn.Module):
+    """Sinusoidal diffusion-step embedding followed by a small MLP."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000.0) / (half - 1)))
+        args = t.float()[:, None] * freqs[None, :]
+        return self.mlp(torch.cat([args.sin(), args.cos()], dim=-1))
+
+
+class ConvBlock(nn.Module):
+    """Conv1d -> GroupNorm -> Mish."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, groups: int):
+        super().__init__()
+        self.conv = nn.Conv1d(cin, cout, kernel, padding=kernel // 2)
+        self.norm = nn.GroupNorm(groups, cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.mish(self.norm(self.conv(x)))
+
+
+class FiLMResBlock(nn.Module):
+    """Two conv blocks; the condition sets a per-channel scale and bias after the first."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int):
+        super().__init__()
+        self.block1 = ConvBlock(cin, cout, kernel, groups)
+        self.block2 = ConvBlock(cout, cout, kernel, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cout * 2))
+        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.cout = cout
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        y = self.block1(x)
+        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        y = self.block2(y * scale + bias)
+        return y + self.skip(x)
+
+
+class TemporalUNet(nn.Module):
+    """Denoiser: noisy action sequence (B, H, D), step (B,), condition (B, C) -> (B, H, D)."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        down_dims: tuple[int, ...],
+        kernel: int = 3,
+        groups: int = 8,
+        step_dim: int = 128,
+    ):
+        super().__init__()
+        self.step = StepEmbedding(step_dim)
+        cdim = cond_dim + step_dim
+        dims = (action_dim, *down_dims)
+        pairs = list(itertools.pairwise(dims))
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock(a, b, cdim, kernel, groups),
+                        FiLMResBlock(b, b, cdim, kernel, groups),
+                        nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1),
+                    ]
+                )
+            )
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([FiLMResBlock(mid, mid, cdim, kernel, groups) for _ in range(2)])
+        self.up = nn.ModuleList()
+        for a, b in reversed(pairs[1:]):
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock(b * 2, a, cdim, kernel, groups),
+                        FiLMResBlock(a, a, cdim, kernel, groups),
+                        nn.ConvTranspose1d(a, a, 4, stride=2, padding=1),
+                    ]
+                )
+            )
+        d0 = down_dims[0]
+        self.final = nn.Sequential(ConvBlock(d0, d0, kernel, groups), nn.Conv1d(d0, action_dim, 1))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        c = torch.cat([self.step(t), cond], dim=-1)
+        x = x.transpose(1, 2)
+        skips = []
+        for res1, res2, down in self.down:
+            x = res2(res1(x, c), c)
+            skips.append(x)
+            x = down(x)
+        for block in self.mid:
+            x = block(x, c)
+        for res1, res2, up in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = up(res2(res1(x, c), c))
+        return self.final(x).transpose(1, 2)

@@ -1,0 +1,231 @@
+"""SGD model, normaliser, presets, checkpoints and inference, on tiny synthetic data."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from sgdapp.policy.config import FORMAT_VERSION, ConfigError, ModelConfig, PolicyConfig
+from sgdapp.policy.data import build_frames, fit_normalizer, make_samples
+from sgdapp.policy.diffusion import SGDModel
+from sgdapp.policy.errors import CheckpointError, EmptyCloudError, PolicyInputError
+from sgdapp.policy.inference import Policy
+from sgdapp.policy.normalizer import MinMax
+from sgdapp.policy.presets import METHOD_PRESETS, SIZES, make_config
+from sgdapp.policy.synthetic import reach_episode
+from sgdapp.policy.train import TrainConfig, Trainer
+
+
+def tiny(preset="sgd", **top):
+    cfg = make_config(preset, **top)
+    cfg.sgp.n_points = 64
+    cfg.model = ModelConfig(
+        encoder_dims=(16, 32), encoder_out=32, h_dims=(32, 32), down_dims=(32, 64), step_embed_dim=32
+    )
+    return cfg.validate()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny policy trained for a few steps and saved."""
+    cfg = tiny()
+    eps = [reach_episode(i, steps=12) for i in range(2)]
+    frames = build_frames(eps, cfg)
+    out = tmp_path_factory.mktemp("ckpt")
+    tr = Trainer(cfg, TrainConfig(steps=4, batch_size=8, checkpoint_every=0, device="cpu"), frames,
+                 make_samples(frames, cfg), out)
+    tr.run()
+    return out, eps
+
+
+def obs(ep, t):
+    return {k: ep[k][t] for k in ("depth", "labels", "T_base_camera", "h")} | {"K": ep["K"]}
+
+
+def test_normaliser_round_trip_and_flat_dims():
+    x = np.random.default_rng(0).normal(size=(100, 4)).astype(np.float32)
+    x[:, 2] = 0.3  # constant: only centred
+    n = MinMax.fit(x)
+    y = n.normalize(x)
+    assert y[:, [0, 1, 3]].min() == pytest.approx(-1) and y[:, [0, 1, 3]].max() == pytest.approx(1)
+    np.testing.assert_allclose(y[:, 2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(n.unnormalize(y), x, atol=1e-5)
+    t = torch.from_numpy(x)
+    torch.testing.assert_close(n.unnormalize(n.normalize(t)), t, atol=1e-5, rtol=0)
+
+
+def test_normaliser_covers_the_augmented_actions():
+    """Actions along x only must not be squeezed into a flat y range when yaw is augmented."""
+    cfg = tiny()
+    frames = build_frames([reach_episode(0, steps=30)], cfg)
+    samples = make_samples(frames, cfg)
+
+    n = fit_normalizer(frames, samples, cfg.augment)
+    r = float(np.linalg.norm(samples.action[..., :2], axis=-1).max())
+    assert n.action.high[0] == pytest.approx(r, rel=0.02) and n.action.high[1] == pytest.approx(r, rel=0.02)
+    assert n.action.low[3] == 0.0 and n.action.high[3] == 1.0
+
+
+def test_model_shapes():
+    cfg = tiny()
+    m = SGDModel(cfg)
+    pts, lab = torch.randn(3, 2, 64, 3), torch.randint(0, 2, (3, 2, 64))
+    h, act = torch.randn(3, 2, 9), torch.rand(3, 4, 4)
+    cond = m.condition(pts, lab, h)
+    assert cond.shape == (3, 2 * (32 + 32))
+    assert m.unet(act, torch.tensor([0, 5, 99]), cond).shape == (3, 4, 4)
+    assert m.sample(cond, torch.Generator().manual_seed(0)).shape == (3, 4, 4)
+    loss = m.loss(pts, lab, h, act, torch.Generator().manual_seed(0))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+
+
+def test_horizon_16_and_delta_yaw_shapes():
+    cfg = tiny(horizon=16, n_action_steps=8, use_delta_yaw=True)
+    m = SGDModel(cfg)
+    cond = m.condition(torch.randn(2, 2, 64, 3), torch.zeros(2, 2, 64, dtype=torch.long), torch.randn(2, 2, 9))
+    assert m.sample(cond, torch.Generator()).shape == (2, 16, 5)
+
+
+def test_encoder_winner_shortcut_matches_full_gradients():
+    cfg = tiny()
+    enc = SGDModel(cfg).points.double()
+    pts, lab = torch.randn(4, 100, 3, dtype=torch.float64), torch.randint(0, 2, (4, 100))
+    w = torch.randn(4, 32, dtype=torch.float64)
+    (enc(pts, lab) * w).sum().backward()
+    fast = [p.grad.clone() for p in enc.parameters()]
+    enc.zero_grad()
+    full = enc.out_norm(enc.project(enc.per_point(pts, lab).amax(dim=1)))
+    (full * w).sum().backward()
+    for a, p in zip(fast, enc.parameters(), strict=True):
+        torch.testing.assert_close(a, p.grad)
+
+
+def test_presets_differ_exactly_where_they_should():
+    base = make_config("sgd").to_dict()
+
+    def diff(name):
+        d = make_config(name).to_dict()
+        out = {}
+        for sec in ("sgp", "augment", "model", "diffusion"):
+            out |= {f"{sec}.{k}": v for k, v in d[sec].items() if v != base[sec][k]}
+        return out
+
+    assert diff("dp3") == {"sgp.frame": "base", "sgp.sampling": "uniform", "augment.yaw": False}
+    assert diff("no-cat") == {"sgp.sampling": "uniform"}
+    assert diff("base-frame") == {"sgp.frame": "base"}
+    assert diff("no-aug") == {"augment.yaw": False}
+    assert set(METHOD_PRESETS) == {"sgd", "dp3", "no-cat", "base-frame", "no-aug"}
+    paper = make_config("sgd", size="paper")
+    assert paper.model.down_dims == (512, 1024, 2048) and paper.sgp.n_points == 1024
+    assert set(SIZES) >= {"small", "paper"}
+    with pytest.raises(ConfigError, match="unknown preset"):
+        make_config("nope")
+
+
+def test_config_json_round_trip_and_version_check():
+    cfg = make_config("dp3", size="paper")
+    again = PolicyConfig.from_json(cfg.to_json())
+    assert again == cfg
+    data = json.loads(cfg.to_json())
+    data["format_version"] = FORMAT_VERSION + 1
+    with pytest.raises(ConfigError, match="format_version"):
+        PolicyConfig.from_dict(data)
+    data["format_version"] = FORMAT_VERSION
+    data["model"]["bogus"] = 1
+    with pytest.raises(ConfigError, match="bogus"):
+        PolicyConfig.from_dict(data)
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(trained):
+    out, eps = trained
+    hist = [obs(eps[0], 0), obs(eps[0], 1)]
+    a = Policy.from_checkpoint(out, device="cpu")
+    b = Policy.from_checkpoint(out, device="cpu")
+    pa, pb = a.predict(hist), b.predict(hist)
+    np.testing.assert_array_equal(pa, pb)
+    assert pa.shape == (4, 4)
+    assert a.act(hist).shape == (3, 4)
+    a.reset()
+    np.testing.assert_array_equal(a.predict(hist), pa)  # reset restarts the noise sequence
+    # the saved EMA weights are exactly what the model holds after loading
+    from safetensors.torch import load_file
+
+    saved = load_file(str(out / "ema.safetensors"))
+    for k, v in a.model.state_dict().items():
+        torch.testing.assert_close(v, saved[k], rtol=0, atol=0)
+
+
+def test_act_pads_a_short_history(trained):
+    out, eps = trained
+    p = Policy.from_checkpoint(out, device="cpu")
+    one = p.predict([obs(eps[0], 0)])
+    p.reset()
+    two = p.predict([obs(eps[0], 0), obs(eps[0], 0)])
+    np.testing.assert_array_equal(one, two)
+
+
+def test_act_rejects_bad_observations(trained):
+    out, eps = trained
+    p = Policy.from_checkpoint(out, device="cpu")
+    o = obs(eps[0], 0)
+    with pytest.raises(EmptyCloudError):
+        p.act([o | {"depth": np.zeros_like(o["depth"])}])
+    bad = o["h"].copy()
+    bad[1] = np.nan
+    with pytest.raises(PolicyInputError, match="NaN"):
+        p.act([o | {"h": bad}])
+    with pytest.raises(PolicyInputError, match="lacks"):
+        p.act([{"depth": o["depth"]}])
+    with pytest.raises(PolicyInputError):
+        p.act([])
+
+
+def test_missing_partial_and_incompatible_checkpoints(trained, tmp_path):
+    out, _ = trained
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        Policy.from_checkpoint(tmp_path / "none")
+    import shutil
+
+    part = tmp_path / "partial"
+    shutil.copytree(out, part)
+    (part / "ema.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="lacks ema"):
+        Policy.from_checkpoint(part)
+    (part / "manifest.json").unlink()
+    with pytest.raises(CheckpointError, match="not a complete"):
+        Policy.from_checkpoint(part)
+    tampered = tmp_path / "tampered"
+    shutil.copytree(out, tampered)
+    (tampered / "config.json").write_text("{}")
+    with pytest.raises(CheckpointError, match="wrong size"):
+        Policy.from_checkpoint(tampered)
+    old = edited_copy(out, tmp_path / "old", lambda c: c.update(format_version=0))
+    with pytest.raises(CheckpointError, match="format_version"):
+        Policy.from_checkpoint(old)
+    wrong = edited_copy(out, tmp_path / "wrong", lambda c: c["model"].update(down_dims=[64, 128]))
+    with pytest.raises(CheckpointError, match="do not match"):
+        Policy.from_checkpoint(wrong)
+
+
+def edited_copy(src, dst, edit):
+    """A copy of a checkpoint whose config was edited consistently (manifest updated)."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    cfg = json.loads((dst / "config.json").read_text())
+    edit(cfg)
+    text = json.dumps(cfg)
+    (dst / "config.json").write_text(text)
+    manifest = json.loads((dst / "manifest.json").read_text())
+    manifest["files"]["config.json"] = len(text.encode())
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    return dst
+
+
+def test_no_pickle_in_checkpoints(trained):
+    out, _ = trained
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(
+        ["config.json", "ema.safetensors", "manifest.json", "model.safetensors", "normalizer.safetensors",
+         "optimizer.safetensors", "trainer.json"]
+    )
