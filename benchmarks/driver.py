@@ -35,9 +35,8 @@ def _mock_process(version: tuple[int, int, int, int], backend: str, conn, second
         from sgdapp.drivers.mock_backend import KinematicArm
 
         arm = KinematicArm()
-    freq = 500.0 if version[0] >= 5 else 125.0
-    mock = MockURController(arm, MockConfig(ports=MockPorts.ephemeral(), powered=True, version=version,
-                                            frequency=freq), ik=ik).start()
+    mock = MockURController(arm, MockConfig(ports=MockPorts.ephemeral(), powered=True, version=version),
+                            ik=ik).start()
     conn.send(mock.ports)
     conn.recv()  # the client is done
     log = list(mock.program.servo_log) if mock.program else []
@@ -47,7 +46,6 @@ def _mock_process(version: tuple[int, int, int, int], backend: str, conn, second
 
 def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -> dict[str, float]:
     from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
-    from sgdapp.drivers.urscript import ProgramConfig
 
     parent, child = mp.Pipe()
     proc = mp.get_context("spawn").Process(target=_mock_process, args=(version, backend, child, seconds))
@@ -55,7 +53,7 @@ def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -
     try:
         ports = parent.recv()
         freq = 500.0 if version[0] >= 5 else 125.0
-        cfg = UR5eConfig.for_ports(ports, use_gripper=False, program=ProgramConfig(frequency=freq))
+        cfg = UR5eConfig.for_ports(ports, use_gripper=False)  # the program follows the controller rate
         with UR5eRobot(cfg) as robot:
             q0 = robot.state().q.copy()
             sent: dict[int, float] = {}

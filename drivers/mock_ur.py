@@ -64,7 +64,7 @@ class MockConfig:
     host: str = "127.0.0.1"
     ports: MockPorts = field(default_factory=MockPorts)
     version: tuple[int, int, int, int] = (5, 11, 1, 108318)
-    frequency: float = 500.0
+    frequency: float | None = None  # None: 500 Hz for an e-Series version, 125 Hz for CB3
     powered: bool = False  # start RUNNING (brakes released) instead of POWER_OFF
     power_on_delay: float = 0.05  # s from 'power on' to IDLE and from 'brake release' to RUNNING
     protective_unlock_delay: float = 5.0  # s after a protective stop before unlocking is allowed
@@ -210,7 +210,12 @@ class MockURController:
 
     @property
     def period(self) -> float:
-        return 1.0 / self.config.frequency
+        return 1.0 / self.frequency
+
+    @property
+    def frequency(self) -> float:
+        f = self.config.frequency
+        return float(f) if f else (500.0 if self.config.version[0] >= 5 else 125.0)
 
     # -- fault injection -----------------------------------------------------------------------
 
@@ -453,7 +458,7 @@ class MockURController:
         elif t == rp.CONTROL_PACKAGE_SETUP_OUTPUTS:
             freq, names = rp.unpack_setup_outputs_request(pkt.payload)
             types = [rp.OUTPUT_TYPES.get(n, rp.NOT_FOUND) for n in names]
-            max_f = self.config.frequency
+            max_f = self.frequency
             ok = names and rp.NOT_FOUND not in types and 0 < freq <= max_f
             rid = 0
             if ok:

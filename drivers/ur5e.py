@@ -353,10 +353,17 @@ class UR5eRobot:
             self._mode = Mode.SERVO_TCP
 
     def stop(self) -> None:
-        """Decelerate to rest (controlled stop); the next servo command re-arms the program."""
+        """Decelerate to rest (controlled stop); the next servo command re-arms the program.
+
+        Best effort and never raises: callers use it while handling another fault. Without a
+        connection nothing can be sent, and the controller's watchdog halts the arm instead.
+        """
         with self._lock:
-            self._write(Mode.STOP, self._last_target if self._last_target is not None else np.zeros(6))
             self._mode = Mode.STOP
+            try:
+                self._write(Mode.STOP, self._last_target if self._last_target is not None else np.zeros(6))
+            except RobotError as exc:
+                log.warning("stop not sent (%s); the control program's watchdog halts the arm", exc)
 
     def hold(self) -> None:
         """Stop servoing and hold still without a halt (the watchdog does not run while idle)."""

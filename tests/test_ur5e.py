@@ -272,6 +272,7 @@ def test_lost_connection_mid_motion_stops_arm(mock: MockURController) -> None:
         assert mock.program.state == ProgramState.HALT_WATCHDOG
         with pytest.raises(RTDEConnectionError):
             robot.servo_joints(q0)
+        robot.stop()  # best effort: does not raise while handling the fault
         robot.reconnect()
         robot.servo_joints(robot.state().q)
         robot.sync()
