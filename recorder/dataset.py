@@ -278,6 +278,24 @@ class Dataset:
                             sha256=sha256_of(path), dropped=dropped, seed=seed, created=_now(), note=note,
                             root=self.root)
 
+    _EDITABLE = frozenset({"success", "note", "complete"})
+
+    def update_entry(self, entry_id: int, **changes: Any) -> EpisodeEntry:
+        """Change an entry's marks (success, note, complete) in the index, which is the authority
+        training filters on; the episode file itself is not rewritten."""
+        self._require_lock()
+        bad = set(changes) - self._EDITABLE
+        if bad:
+            raise DatasetError(f"{self.index_path}: cannot change {', '.join(sorted(bad))} of an episode "
+                               f"(editable: {', '.join(sorted(self._EDITABLE))})")
+        entry = next((e for e in self.entries if e.id == entry_id), None)
+        if entry is None:
+            raise DatasetError(f"{self.index_path}: no episode {entry_id} in the index")
+        for k, v in changes.items():
+            setattr(entry, k, v)
+        self._save()
+        return entry
+
     def discard(self, writer: EpisodeWriter) -> Path:
         """Abandon an episode being written: close it and move it to the trash, unindexed."""
         self._require_lock()

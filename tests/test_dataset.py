@@ -283,3 +283,15 @@ def test_discard_while_recording_keeps_the_index(ds3):
         assert [e["event"] for e in ep.events()][-2:] == ["discard", "stop"]
     assert [e.id for e in Dataset.open(ds3.root).entries] == [0, 1, 2]
     assert Dataset.open(ds3.root).unindexed() == []
+
+
+def test_update_entry_marks_in_the_index(ds3):
+    with ds3.lock():
+        ds3.update_entry(1, success=True, note="operator says fine")
+        with pytest.raises(DatasetError, match="cannot change sha256"):
+            ds3.update_entry(1, sha256="0" * 64)
+        with pytest.raises(DatasetError, match="no episode 9"):
+            ds3.update_entry(9, success=False)
+    ds = Dataset.open(ds3.root)
+    assert [e.id for e in ds.episodes()] == [0, 1, 2] and ds.entries[1].note == "operator says fine"
+    assert ds.validate() == []
