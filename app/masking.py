@@ -1,0 +1,428 @@
+"""Masking a dataset: the glue between the recorder's episodes and the segmenters and trackers.
+
+Both `sgdapp mask --headless` and the interactive mask screen drive a `MaskSession`:
+
+    session = MaskSession.open("data/pick", MaskOptions(segmenter="click"))
+    ref = session.episodes[0]
+    frame = session.frame(ref)                       # first frame, as a policy.segment.Frame
+    labels = session.segment(frame, points)          # after every click: cheap, cached per frame
+    session.set_reference(frame, labels, points)     # the user pressed enter
+    result = session.mask_episode(ref, labels)       # track through the episode, write /labels
+    for entry in session.episodes[1:]:
+        prop = session.propose(entry)                # matched clicks + labels + scores
+        # show prop.labels; if any(not m.ok for m in prop.matches), let the user fix prop.points
+        session.mask_episode(entry, prop.labels, matches=prop.matches)
+
+`mask_dataset` runs exactly that loop without a screen.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sgdapp.policy.segment import (
+    ROBOT_LABEL,
+    ClickPoint,
+    Frame,
+    OracleSegmenter,
+    Segmenter,
+    SegmentError,
+    Tracker,
+    apply_mapping,
+    label_ious,
+    oracle_mapping,
+)
+from sgdapp.policy.segment_match import Match, describe, match_objects
+from sgdapp.recorder.dataset import Dataset, DatasetError, EpisodeEntry
+from sgdapp.recorder.reader import EpisodeArrays, EpisodeError, EpisodeReader
+
+SEGMENTERS = ("click", "sam", "oracle")
+TRACKERS = ("reproject", "cutie", "oracle")
+
+
+class MaskingError(RuntimeError):
+    """Masking cannot go on (bad clicks, no oracle, unreadable episode); the message says why."""
+
+
+@dataclass(frozen=True)
+class MaskOptions:
+    """Which backends to use. checkpoint feeds `sam` or `cutie`; tracker_checkpoint `cutie` when both do."""
+
+    segmenter: str = "click"
+    tracker: str = "reproject"
+    checkpoint: Path | None = None
+    tracker_checkpoint: Path | None = None
+    sam_model: str | None = None  # vit_t (MobileSAM), vit_b, vit_l, vit_h; None: read from the checkpoint
+
+    @property
+    def source(self) -> str:
+        """What is written as the labels' source in the episode metadata, e.g. "click+reproject"."""
+        return f"{self.segmenter}+{self.tracker}"
+
+
+# --- backends ----------------------------------------------------------------------------
+def make_segmenter(name: str, checkpoint: Path | None = None, sam_model: str | None = None) -> Segmenter:
+    """A segmenter by name; `sam` needs a checkpoint file (the project never downloads weights)."""
+    if name == "click":
+        from sgdapp.policy.segment_click import ClickSegmenter
+
+        return ClickSegmenter()
+    if name == "oracle":
+        return OracleSegmenter()
+    if name == "sam":
+        if checkpoint is None:
+            raise MaskingError("the sam segmenter needs --checkpoint PATH (a SAM or MobileSAM state dict); "
+                               "sgdapp never downloads weights")
+        from sgdapp.policy.segment_sam import SamSegmenter
+
+        try:
+            return SamSegmenter.from_checkpoint(checkpoint, model_type=sam_model)
+        except (SegmentError, OSError) as exc:
+            raise MaskingError(str(exc)) from exc
+    raise MaskingError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+
+
+def make_tracker(name: str, checkpoint: Path | None = None) -> Tracker:
+    """A tracker by name; `cutie` needs a checkpoint file."""
+    if name == "reproject":
+        from sgdapp.policy.track import ReprojectTracker
+
+        return ReprojectTracker()
+    if name == "oracle":
+        from sgdapp.policy.track import OracleTracker
+
+        return OracleTracker()
+    if name == "cutie":
+        if checkpoint is None:
+            raise MaskingError("the cutie tracker needs a checkpoint (--checkpoint, or --tracker-checkpoint "
+                               "when the segmenter takes one too); sgdapp never downloads weights")
+        from sgdapp.policy.track_cutie import CutieTracker
+
+        try:
+            return CutieTracker.from_checkpoint(checkpoint)
+        except (SegmentError, OSError) as exc:
+            raise MaskingError(str(exc)) from exc
+    raise MaskingError(f"unknown tracker {name!r}; choose one of {', '.join(TRACKERS)}")
+
+
+# --- episodes as frames ------------------------------------------------------------------
+def sim_object_names(task: str, count: int) -> list[str] | None:
+    """The stand-in task's object names in click order, when the count fits."""
+    try:
+        from sgdapp.sim.tasks import TASKS
+    except Exception:  # pragma: no cover - the sim is part of the install
+        return None
+    t = TASKS.get(task)
+    if t is None or count > len(t.labelled_bodies):
+        return None
+    return list(t.labelled_bodies[:count])
+
+
+class EpisodeFrames:
+    """One episode's frames for masking, loaded once (depth and colour for every step).
+
+    `renderer` holds the stand-in renderer's labels (255 = robot) when they can be had: as
+    recorded, if the `/labels` channel was never rewritten, or else by replaying the recorded
+    actions in the stand-in from the episode's seed (checked against the recorded depth).
+    """
+
+    def __init__(self, path: Path, want_renderer: bool = False) -> None:
+        self.path = Path(path)
+        try:
+            with EpisodeReader(self.path) as ep:
+                self.meta: dict[str, Any] = dict(ep.metadata)
+                self.arrays: EpisodeArrays = ep.load_arrays(rgb=True, labels=True)
+        except EpisodeError as exc:
+            raise MaskingError(str(exc)) from exc
+        self.renderer: np.ndarray | None = None
+        self.renderer_source: str | None = None
+        if want_renderer:
+            self.renderer, self.renderer_source = self._renderer_labels()
+
+    def __len__(self) -> int:
+        return len(self.arrays)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.arrays.depth.shape[1], self.arrays.depth.shape[2]
+
+    def frame(self, i: int) -> Frame:
+        a = self.arrays
+        return Frame(rgb=a.rgb[i], depth=a.depth[i], K=a.K, T_base_camera=a.T_base_camera[i], tcp=a.tcp[i],
+                     gripper=float(a.gripper[i]), labels=None if self.renderer is None else self.renderer[i])
+
+    def _renderer_labels(self) -> tuple[np.ndarray, str]:
+        if self.meta.get("robot") != "sim":
+            raise MaskingError(f"{self.path.name}: the oracle needs the stand-in's renderer labels; this episode "
+                               f"was recorded on robot {self.meta.get('robot')!r}")
+        lab = self.arrays.labels
+        if "labels" not in self.meta and lab is not None and np.any(lab == ROBOT_LABEL):
+            return lab, "recorded"
+        return resimulate_labels(self.path, self.meta, self.arrays), "replayed"
+
+
+def resimulate_labels(path: Path, meta: dict[str, Any], arrays: EpisodeArrays, depth_tol: float = 0.002) -> np.ndarray:
+    """Replay an episode's recorded actions in the stand-in and render the renderer's labels.
+
+    Needed once `/labels` holds a mask rather than the renderer's output. The stand-in is
+    deterministic for a seed; the replay is checked frame by frame against the recorded depth,
+    so an episode that cannot be reproduced (teleoperated outside SimEnv.step, camera moved)
+    fails loudly instead of giving a wrong ground truth.
+    """
+    from sgdapp.drivers.interfaces import Action
+    from sgdapp.sim.env import SimConfig, SimEnv
+
+    extra = meta.get("extra") or {}
+    try:
+        cfg = SimConfig(width=int(meta["width"]), height=int(meta["height"]),
+                        region_scale=float(extra.get("region_scale", 1.0)),
+                        control_hz=float(extra.get("control_hz", 10.0)))
+        env = SimEnv(str(meta["task"]), cfg)
+        seed = int(meta["seed"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise MaskingError(f"{path.name}: cannot replay the episode in the stand-in ({exc})") from exc
+    try:
+        if not np.allclose(env.camera_info.T_base_camera, arrays.T_base_camera[0], atol=1e-6):
+            raise MaskingError(f"{path.name}: the recorded camera pose is not the stand-in's nominal one; "
+                               "cannot replay for the oracle")
+        out = np.zeros(arrays.depth.shape, np.int32)
+        obs = env.reset(seed)
+        for i in range(len(arrays)):
+            if i:
+                a = arrays.action[i - 1]
+                if not np.all(np.isfinite(a)):
+                    raise MaskingError(f"{path.name}: frame {i - 1} has no action; cannot replay for the oracle")
+                obs = env.step(Action(a[:3].copy(), float(a[3]), float(arrays.delta_yaw[i - 1]), "expert"))
+            rec = arrays.depth[i]
+            both = (rec > 0) & (obs.depth > 0) & (obs.depth < 65.0)
+            if both.any() and np.median(np.abs(obs.depth[both] - rec[both])) > depth_tol:
+                raise MaskingError(f"{path.name}: frame {i}: the replay differs from the recording; "
+                                   "the oracle is not available for this episode")
+            out[i] = obs.labels
+        return out
+    finally:
+        env.close()
+
+
+# --- one session -------------------------------------------------------------------------
+@dataclass
+class Proposal:
+    """A later episode's first-frame mask, made from the reference by matching."""
+
+    entry: EpisodeEntry
+    frame: Frame
+    points: list[ClickPoint]
+    labels: np.ndarray
+    matches: list[Match]
+
+    @property
+    def needs_review(self) -> bool:
+        return any(not m.ok for m in self.matches)
+
+
+@dataclass
+class EpisodeMaskResult:
+    entry: EpisodeEntry
+    frames: int
+    objects: int
+    seconds: float
+    matches: list[Match] | None = None  # None for the reference episode
+    iou_first: dict[int, float] | None = None  # against the oracle, when asked
+    iou_mean: dict[int, float] | None = None
+    iou_last: dict[int, float] | None = None
+
+
+ProgressFn = Callable[[int, int], None]  # (frames done, frames in the episode)
+
+
+@dataclass
+class MaskSession:
+    """Mask the episodes of one dataset with one segmenter and one tracker (see the module docstring)."""
+
+    dataset: Dataset
+    options: MaskOptions
+    episodes: list[EpisodeEntry]
+    compare_oracle: bool = False
+    segmenter: Segmenter = field(init=False)
+    tracker: Tracker = field(init=False)  # reused per episode: `start()` resets it
+    _reference: tuple[Frame, np.ndarray, list[ClickPoint]] | None = field(default=None, init=False)
+    _models: list | None = field(default=None, init=False)
+    _oracle_map: dict[int, int] | None = field(default=None, init=False)
+    _cache: dict[int, EpisodeFrames] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        opts = self.options
+        if opts.segmenter not in SEGMENTERS:
+            raise MaskingError(f"unknown segmenter {opts.segmenter!r}; choose one of {', '.join(SEGMENTERS)}")
+        if opts.tracker not in TRACKERS:
+            raise MaskingError(f"unknown tracker {opts.tracker!r}; choose one of {', '.join(TRACKERS)}")
+        self.segmenter = make_segmenter(opts.segmenter, opts.checkpoint if opts.segmenter == "sam" else None,
+                                        opts.sam_model)
+        self.tracker = make_tracker(opts.tracker, self._tracker_checkpoint())  # fails now, not after the clicks
+
+    @classmethod
+    def open(cls, path: str | Path, options: MaskOptions, episodes: Sequence[int] | None = None,
+             compare_oracle: bool = False) -> MaskSession:
+        """Open a dataset for masking; `episodes` are episode ids (default: every indexed episode)."""
+        try:
+            ds = Dataset.open(path, strict=True)
+        except DatasetError as exc:
+            raise MaskingError(str(exc)) from exc
+        entries = ds.episodes(include_incomplete=True, include_failed=True)
+        if episodes is not None:
+            known = {e.id: e for e in entries}
+            missing = [i for i in episodes if i not in known]
+            if missing:
+                raise MaskingError(f"{ds.root}: no episode(s) {', '.join(map(str, missing))}; the dataset has "
+                                   f"{', '.join(str(e.id) for e in entries) or 'none'}")
+            entries = [known[i] for i in episodes]
+        if not entries:
+            raise MaskingError(f"{ds.root}: no episodes to mask")
+        return cls(ds, options, entries, compare_oracle)
+
+    def _tracker_checkpoint(self) -> Path | None:
+        o = self.options
+        if o.tracker != "cutie":
+            return None
+        return o.tracker_checkpoint or (o.checkpoint if o.segmenter != "sam" else None)
+
+    @property
+    def needs_renderer(self) -> bool:
+        return self.compare_oracle or "oracle" in (self.options.segmenter, self.options.tracker)
+
+    def frames(self, entry: EpisodeEntry) -> EpisodeFrames:
+        """The episode's frames (cached for the episode being worked on only: they are large)."""
+        if entry.id not in self._cache:
+            self._cache.clear()
+            self._cache[entry.id] = EpisodeFrames(entry.path, want_renderer=self.needs_renderer)
+        return self._cache[entry.id]
+
+    def frame(self, entry: EpisodeEntry, i: int = 0) -> Frame:
+        return self.frames(entry).frame(i)
+
+    def segment(self, frame: Frame, points: Sequence[ClickPoint]) -> np.ndarray:
+        """The label image for the clicks so far (the interactive screen calls this after each click)."""
+        try:
+            return self.segmenter.segment(frame, list(points))
+        except SegmentError as exc:
+            raise MaskingError(str(exc)) from exc
+
+    def set_reference(self, frame: Frame, labels: np.ndarray, points: Sequence[ClickPoint] = ()) -> None:
+        """The accepted first-episode mask, from which later episodes are matched."""
+        if not np.any(labels > 0):
+            raise MaskingError("the mask is empty: click at least one object")
+        self._reference = (frame, np.asarray(labels), list(points))
+        self._models = describe(frame, labels)
+        if frame.labels is not None:
+            self._oracle_map = {}
+            renderer = np.asarray(frame.labels)
+            for k in sorted(int(v) for v in np.unique(labels) if v > 0):
+                vals, counts = np.unique(renderer[labels == k], return_counts=True)
+                ok = (vals > 0) & (vals < ROBOT_LABEL)
+                if ok.any():
+                    self._oracle_map.setdefault(int(vals[ok][counts[ok].argmax()]), k)
+
+    def propose(self, entry: EpisodeEntry) -> Proposal:
+        """Re-seed the reference's objects in this episode's first frame and segment them."""
+        if self._reference is None or self._models is None:
+            raise MaskingError("mask the first episode before proposing masks for the others")
+        frame = self.frame(entry)
+        if isinstance(self.segmenter, OracleSegmenter) and frame.labels is not None:
+            mapping = self._oracle_map or oracle_mapping(np.asarray(frame.labels), [])
+            labels = apply_mapping(np.asarray(frame.labels), mapping)
+            matches = [Match(k, None, 1.0, bool(np.any(labels == k)), "oracle") for k in sorted(mapping.values())]
+            return Proposal(entry, frame, [], labels, matches)
+        try:
+            matches = match_objects(self._models, frame)
+        except SegmentError as exc:
+            raise MaskingError(f"episode {entry.id}: {exc}") from exc
+        points = [m.click for m in matches if m.click is not None]
+        labels = self.segment(frame, points) if points else np.zeros(frame.shape, np.int32)
+        return Proposal(entry, frame, points, labels, matches)
+
+    def track(self, entry: EpisodeEntry, first: np.ndarray, progress: ProgressFn | None = None) -> np.ndarray:
+        """(T, H, W) int32 labels: `first` on frame 0, the tracker's output after it."""
+        frames = self.frames(entry)
+        tracker = self.tracker
+        out = np.zeros((len(frames), *frames.shape), np.int32)
+        out[0] = first
+        try:
+            tracker.start(frames.frame(0), first)
+            for i in range(1, len(frames)):
+                out[i] = tracker.track(frames.frame(i))
+                if progress is not None:
+                    progress(i + 1, len(frames))
+        except SegmentError as exc:
+            raise MaskingError(f"episode {entry.id}: {exc}") from exc
+        return out
+
+    def write(self, entry: EpisodeEntry, labels: np.ndarray) -> EpisodeEntry:
+        """Replace the episode's `/labels` channel through the recorder (atomic; index sha updated)."""
+        count = int(labels.max(initial=0))
+        names = sim_object_names(str(self.frames(entry).meta.get("task", "")), count)
+        try:
+            with self.dataset.lock():
+                return self.dataset.write_labels(entry, labels, source=self.options.source, objects=names)
+        except (DatasetError, EpisodeError) as exc:
+            raise MaskingError(str(exc)) from exc
+
+    def mask_episode(self, entry: EpisodeEntry, first: np.ndarray, matches: list[Match] | None = None,
+                     progress: ProgressFn | None = None) -> EpisodeMaskResult:
+        """Track from an accepted first mask, write the labels, and (if asked) score them against the oracle."""
+        t0 = time.perf_counter()
+        labels = self.track(entry, first, progress)
+        result = EpisodeMaskResult(entry, len(labels), int(first.max(initial=0)), 0.0, matches)
+        renderer = self.frames(entry).renderer if self.compare_oracle else None
+        if renderer is not None:
+            objs = sorted(int(v) for v in np.unique(first) if v > 0)
+            truth = [apply_mapping(renderer[i], self._oracle_map or {k: k for k in objs}) for i in range(len(labels))]
+            per = [label_ious(labels[i], truth[i], objs) for i in range(len(labels))]
+            result.iou_first, result.iou_last = per[0], per[-1]
+            result.iou_mean = {k: float(np.mean([p[k] for p in per])) for k in objs}
+        self.write(entry, labels)
+        result.seconds = time.perf_counter() - t0
+        return result
+
+
+def mask_dataset(path: str | Path, options: MaskOptions, points: Sequence[ClickPoint] = (),
+                 episodes: Sequence[int] | None = None, compare_oracle: bool = False,
+                 log: Callable[[str], None] = print, progress: ProgressFn | None = None) -> list[EpisodeMaskResult]:
+    """Headless masking: clicks on the first episode, matching and tracking for all of them."""
+    session = MaskSession.open(path, options, episodes, compare_oracle)
+    ref = session.episodes[0]
+    frame = session.frame(ref)
+    if not points and options.segmenter != "oracle":
+        raise MaskingError(f"the {options.segmenter} segmenter needs clicks: --points x,y[,object] ...")
+    first = session.segment(frame, points)
+    if not np.any(first > 0):
+        raise MaskingError(f"episode {ref.id}: the clicks selected nothing; check --points against the first frame")
+    session.set_reference(frame, first, points)
+    results = [session.mask_episode(ref, first, progress=progress)]
+    log(describe_result(results[-1]))
+    for entry in session.episodes[1:]:
+        prop = session.propose(entry)
+        for m in prop.matches:
+            if not m.ok:
+                log(f"warning: episode {entry.id}: object {m.obj}: {m.reason} (score {m.score:.2f}); "
+                    "correct it in the mask screen")
+        results.append(session.mask_episode(entry, prop.labels, prop.matches, progress))
+        log(describe_result(results[-1]))
+    return results
+
+
+def describe_result(r: EpisodeMaskResult) -> str:
+    """One log line per masked episode."""
+    line = f"episode {r.entry.id:6d}  {r.frames:4d} frames  {r.objects} object(s)  {r.seconds:5.1f} s"
+    if r.matches is not None:
+        line += "  matched " + ", ".join(f"{m.obj}:{m.score:.2f}{'' if m.ok else '?'}" for m in r.matches)
+    if r.iou_mean is not None:
+        def fmt(d: dict[int, float] | None) -> str:
+            return "/".join(f"{v:.2f}" for v in (d or {}).values())
+
+        line += f"  IoU vs oracle first {fmt(r.iou_first)} mean {fmt(r.iou_mean)} last {fmt(r.iou_last)}"
+    return line + f"  -> {r.entry.file} /labels"
