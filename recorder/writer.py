@@ -274,11 +274,15 @@ class EpisodeWriter:
                 raise self._fail(f"{name} has shape {np.shape(val)}, expected {shape}")
             if not np.all(np.isfinite(val)):
                 raise self._fail(f"{name} is not finite")
+        if not np.isfinite(obs.gripper):
+            raise self._fail(f"gripper position {obs.gripper!r} is not finite")
         if not np.isfinite(obs.t) or (self._last_t is not None and obs.t < self._last_t):
             raise self._fail(f"time stamp {obs.t} is not monotonic (previous {self._last_t})")
         if action is not None:
             if np.shape(action.delta_xyz) != (3,) or not np.all(np.isfinite(action.delta_xyz)):
                 raise self._fail(f"action delta_xyz must be 3 finite numbers, got {action.delta_xyz!r}")
+            if not (np.isfinite(action.gripper) and np.isfinite(action.delta_yaw)):
+                raise self._fail(f"action gripper/delta_yaw must be finite, got {action!r}")
             if action.source not in ACTION_SOURCES:
                 raise self._fail(f"action source {action.source!r} is not one of {ACTION_SOURCES}")
 

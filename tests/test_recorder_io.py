@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from sgdapp.drivers.interfaces import Action
 from sgdapp.recorder import channels as ch
 from sgdapp.recorder import codec
 from sgdapp.recorder.reader import EpisodeReader
@@ -203,6 +204,7 @@ def test_resolution_change_mid_episode_is_refused(tmp_path):
     (lambda o: o.__class__(**{**o.__dict__, "q": np.zeros(5)}), "q has shape"),
     (lambda o: o.__class__(**{**o.__dict__, "tcp": np.full((4, 4), np.nan)}), "tcp is not finite"),
     (lambda o: o.__class__(**{**o.__dict__, "rgb": o.rgb.astype(np.float32)}), "uint8"),
+    (lambda o: o.__class__(**{**o.__dict__, "gripper": float("nan")}), "gripper position nan"),
 ])
 def test_bad_observations_name_file_and_frame(tmp_path, bad, match):
     w = EpisodeWriter(tmp_path / "ep.mcap", info())
@@ -210,6 +212,18 @@ def test_bad_observations_name_file_and_frame(tmp_path, bad, match):
     with pytest.raises(RecorderError, match=f"ep.mcap: frame 1: .*{match}"):
         w.write(bad(fake_obs(1)))
     w.close()
+
+
+def test_bad_action_names_file_and_frame(tmp_path):
+    w = EpisodeWriter(tmp_path / "ep.mcap", info())
+    with pytest.raises(RecorderError, match="frame 0: action gripper/delta_yaw must be finite"):
+        w.write(fake_obs(0), Action(np.zeros(3), gripper=float("nan"), source="teleop"))
+    with pytest.raises(RecorderError, match="frame 0: action source 'joystick'"):
+        w.write(fake_obs(0), Action(np.zeros(3), gripper=0.0, source="joystick"))
+    w.write(fake_obs(0), Action(np.zeros(3), gripper=0.0, source="teleop"))
+    w.close()
+    with EpisodeReader(tmp_path / "ep.mcap") as ep:
+        assert len(ep) == 1 and ep[0].action.source == "teleop"
 
 
 def test_refuses_to_overwrite_an_episode(tmp_path):
