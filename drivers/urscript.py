@@ -222,11 +222,19 @@ def sgdapp_control():
     else:
       target = read_target()
       q = target
+      reachable = True
       if mode == 2:
         pose = p[target[0], target[1], target[2], target[3], target[4], target[5]]
-        q = get_inverse_kin(pose, qnear=get_actual_joint_positions())
+        q_now = get_actual_joint_positions()
+        reachable = get_inverse_kin_has_solution(pose, qnear=q_now)
+        if reachable:
+          q = get_inverse_kin(pose, qnear=q_now)
+        end
       end
-      if not within_limits(q):
+      if not reachable:
+        state = 6
+        halt(6)
+      elif not within_limits(q):
         state = 5
         halt(5)
       else:
