@@ -75,6 +75,9 @@ def test_sigkill_mid_episode_then_repair(tmp_path, capsys):
         assert ep[0].t == pytest.approx(first_t, abs=1e-6)
         kept_until = ep[n - 1].t
     duration = last_t - first_t
+    with capsys.disabled():  # the measured figures, for the notes (visible with -s)
+        print(f"\ncut after {duration:.2f} s of episode time; repaired file keeps {kept_until - first_t:.2f} s, "
+              f"{n} frames")
     assert kept_until - first_t >= duration - 1.5, (n, duration, kept_until)
     assert n >= (duration - 1.5) / dt
     assert rep.frames == n
