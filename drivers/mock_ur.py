@@ -33,10 +33,11 @@ log = logging.getLogger(__name__)
 
 # Robot modes, safety modes, runtime states (RTDE.md).
 POWER_OFF, IDLE, RUNNING = 3, 5, 7
-SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP = 1, 3
+SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 6
 RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
 ROBOT_MODE_NAMES = {POWER_OFF: "POWER_OFF", IDLE: "IDLE", RUNNING: "RUNNING"}
-SAFETY_MODE_NAMES = {SAFETY_NORMAL: "NORMAL", SAFETY_PROTECTIVE_STOP: "PROTECTIVE_STOP"}
+SAFETY_MODE_NAMES = {SAFETY_NORMAL: "NORMAL", SAFETY_PROTECTIVE_STOP: "PROTECTIVE_STOP",
+                     SAFETY_ROBOT_EMERGENCY_STOP: "ROBOT_EMERGENCY_STOP"}
 
 IK = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -228,6 +229,22 @@ class MockURController:
                 self.program.protective_stop(self.config.protective_decel)
             self._stop_program("protective stop")
 
+    def trigger_emergency_stop(self) -> None:
+        """The e-stop button: brake hard, stop the program, the gripper answers `?`."""
+        with self._lock:
+            self.safety_mode = SAFETY_ROBOT_EMERGENCY_STOP
+            if self.program is not None:
+                self.program.protective_stop(self.config.protective_decel)
+            self._stop_program("emergency stop")
+            self.gripper.estopped = True
+
+    def release_emergency_stop(self) -> None:
+        """Button released; as on a real arm the brakes stay on until power on + brake release."""
+        with self._lock:
+            self.safety_mode = SAFETY_NORMAL
+            self.robot_mode = IDLE
+            self.gripper.estopped = False
+
     def drop_connections(self) -> None:
         """Close every client connection on every port (the servers keep listening)."""
         for server in self._servers.values():
@@ -345,7 +362,8 @@ class MockURController:
         playing = self._program_playing
         powered = self.robot_mode in (IDLE, RUNNING)
         robot_bits = (1 if powered else 0) | (2 if playing else 0)
-        safety_bits = 1 | (4 if self.safety_mode == SAFETY_PROTECTIVE_STOP else 0)
+        safety_bits = (1 | (4 if self.safety_mode == SAFETY_PROTECTIVE_STOP else 0)
+                       | (128 if self.safety_mode == SAFETY_ROBOT_EMERGENCY_STOP else 0))
         zeros6 = (0.0,) * 6
         dynamic: dict[str, object] = {
             # Controller time advances by exactly one period per cycle, as on a real controller.

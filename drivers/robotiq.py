@@ -72,6 +72,7 @@ class RobotiqGripper:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+        self._buf = b""
 
     def __enter__(self) -> RobotiqGripper:
         self.connect()
@@ -96,10 +97,20 @@ class RobotiqGripper:
             try:
                 data = self._sock.recv(1024)
             except OSError as exc:
+                self.close()  # the next call reconnects
                 raise GripperError(f"gripper connection failed: {exc}") from exc
             if not data:
+                self.close()
                 raise GripperError("gripper closed the connection")
             self._buf += data
+
+    def _send(self, data: bytes) -> None:
+        assert self._sock is not None
+        try:
+            self._sock.sendall(data)
+        except OSError as exc:
+            self.close()
+            raise GripperError(f"gripper connection failed: {exc}") from exc
 
     def set(self, **values: int) -> None:
         """`SET VAR n ...`; answers exactly `ack`."""
@@ -115,7 +126,7 @@ class RobotiqGripper:
             if self._sock is None:
                 self.connect()
             assert self._sock is not None
-            self._sock.sendall(("SET " + " ".join(parts) + "\n").encode("ascii"))
+            self._send(("SET " + " ".join(parts) + "\n").encode("ascii"))
             self._recv(None, exact=b"ack")
 
     def get(self, name: str) -> int:
@@ -126,7 +137,7 @@ class RobotiqGripper:
             if self._sock is None:
                 self.connect()
             assert self._sock is not None
-            self._sock.sendall(f"GET {name}\n".encode("ascii"))
+            self._send(f"GET {name}\n".encode("ascii"))
             line = self._recv(b"\n").decode("ascii", "replace").strip()
         parts = line.split()
         if len(parts) != 2 or parts[0] != name:

@@ -382,13 +382,15 @@ class UR5eRobot:
 
     def _poll_gripper(self) -> None:
         assert self.gripper is not None
-        while not self._closing.wait(0.02):
+        failing = False
+        while not self._closing.wait(0.5 if failing else 0.02):
             try:
                 self._gripper_pos = self.gripper.position()
-            except RobotError as exc:
-                if not self._closing.is_set():
+                failing = False
+            except RobotError as exc:  # e-stop ('?') or a lost socket: keep trying, slowly
+                if not failing and not self._closing.is_set():
                     log.warning("gripper poll failed: %s", exc)
-                return
+                failing = True
 
     # -- recovery ------------------------------------------------------------------------------
 

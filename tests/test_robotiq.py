@@ -76,3 +76,15 @@ def test_refused_and_lost_connections(mock: MockURController) -> None:
         g.get("POS")
     with pytest.raises(ValueError):
         g.set(BOGUS=1)
+
+
+def test_reconnects_after_a_dropped_connection(mock: MockURController) -> None:
+    g = RobotiqGripper(RobotiqConfig(port=mock.ports.gripper, timeout=1.0))
+    g.connect()
+    g.activate()
+    mock.drop_connections()
+    time.sleep(0.05)
+    with pytest.raises(GripperError):
+        g.get("POS")
+    assert g.get("STA") == 3  # a fresh connection to the same (still active) gripper
+    g.close()

@@ -286,3 +286,17 @@ def test_gripper_through_robot(mock: MockURController) -> None:
         assert robot.gripper.wait(timeout=3.0).name == "CONTACT_CLOSING"
         time.sleep(0.1)
         assert robot.state().gripper == pytest.approx(0.6, abs=0.01)
+
+
+def test_emergency_stop_surfaced(mock: MockURController) -> None:
+    with _robot(mock) as robot:
+        robot.servo_joints(robot.state().q)
+        robot.sync()
+        mock.trigger_emergency_stop()
+        with pytest.raises(RobotError, match="emergency stop"):
+            for _ in range(20):
+                robot.sync()
+        with pytest.raises(RobotError, match="emergency stop"):
+            robot.servo_joints(robot.state().q)
+        mock.release_emergency_stop()
+        assert mock.dashboard_reply("robotmode") == "Robotmode: IDLE"
