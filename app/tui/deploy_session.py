@@ -1,0 +1,320 @@
+"""The deploy engine: first-frame mask, then the lead's closed loop (`app.rollout.run_episode`).
+
+One control thread owns the robot, the camera and the renderer; the screen (or the headless
+command) sends it commands and reads `Snapshot`s. The stop key must halt the arm within one
+control cycle, but the loop only looks at `should_stop` between 10 Hz steps, so the robot is
+wrapped in `HaltableRobot`: once halted, the very next servo call stops the arm and raises,
+which the loop turns into a stopped, logged episode. Each run is written as an MCAP episode
+of the log dataset (teleop "policy"), dry runs included.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sgdapp.app.hardware import Rig, RigSource
+from sgdapp.app.rollout import ChunkPolicy, OracleLabeler, RolloutConfig, RolloutResult, StepRecord, run_episode
+from sgdapp.drivers.interfaces import Observation, RobotError
+from sgdapp.drivers.motion import StreamerConfig
+from sgdapp.recorder.dataset import Dataset
+from sgdapp.recorder.writer import EpisodeInfo
+
+log = logging.getLogger(__name__)
+
+
+class HaltedError(RobotError):
+    """The operator pressed stop; the arm was stopped before this servo command."""
+
+
+class HaltableRobot:
+    """A Robot proxy that refuses every servo command once `halted` is set, stopping the arm."""
+
+    def __init__(self, robot: Any, halted: threading.Event) -> None:
+        self.robot, self.halted = robot, halted
+        self.period = robot.period
+        self.cycles_after_halt = 0
+
+    def _gate(self) -> None:
+        if self.halted.is_set():
+            self.robot.stop()
+            raise HaltedError("stopped by the operator (stop key)")
+
+    def servo_tcp(self, tcp: np.ndarray) -> None:
+        self._gate()
+        self.robot.servo_tcp(tcp)
+
+    def servo_joints(self, q: np.ndarray) -> None:
+        self._gate()
+        self.robot.servo_joints(q)
+
+    def sync(self):
+        s = self.robot.sync()
+        if self.halted.is_set():
+            self.cycles_after_halt += 1
+        return s
+
+    def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
+        if not self.halted.is_set():
+            self.robot.set_gripper(position, speed, force)
+
+    def state(self):
+        return self.robot.state()
+
+    def stop(self) -> None:
+        self.robot.stop()
+
+    def close(self) -> None:
+        self.robot.close()
+
+    def __enter__(self) -> HaltableRobot:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def obs_frame(obs: Observation):
+    """An Observation as the segmenters' Frame."""
+    from sgdapp.policy.segment import Frame
+
+    return Frame(rgb=obs.rgb, depth=obs.depth, K=obs.K, T_base_camera=obs.T_base_camera, tcp=obs.tcp,
+                 gripper=float(obs.gripper), labels=obs.labels)
+
+
+class TrackingLabeler:
+    """The accepted first-frame mask, carried on by a tracker (reproject by default)."""
+
+    def __init__(self, first: np.ndarray, tracker: Any) -> None:
+        self._first, self.tracker = np.asarray(first, np.int32), tracker
+
+    def first(self, obs: Observation) -> np.ndarray:
+        self.tracker.start(obs_frame(obs), self._first)
+        return self._first
+
+    def next(self, obs: Observation) -> np.ndarray:
+        return np.asarray(self.tracker.track(obs_frame(obs)), np.int32)
+
+
+@dataclass
+class DeploySnapshot:
+    mode: str = "starting"  # starting | mask | running | done | error | closed
+    obs: Observation | None = None
+    labels: np.ndarray | None = None
+    step: int = 0
+    seed: int = 0
+    episode: int = 0
+    result: RolloutResult | None = None
+    message: str = ""
+    robot_status: str = ""
+    recovery: tuple[str, ...] = ()
+    policy_ms: float = 0.0
+    logged: list[Path] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class DeployOptions:
+    task: str = "pick-place"
+    checkpoint: str = ""
+    mask: str = "click"  # click | oracle
+    tracker: str = "reproject"
+    max_steps: int = 200
+    dry_run: bool = False
+    seed: int = 0
+    log_dir: Path | None = None
+    extra_steps: int = 0
+
+
+class DeploySession:
+    """Owns the deploy control thread; `prepare`, `run`, `halt`, `recover` may be called from any thread."""
+
+    def __init__(self, rig: Rig, policy: ChunkPolicy, options: DeployOptions) -> None:
+        self.rig, self.policy, self.options = rig, policy, options
+        self.halted = threading.Event()
+        self.robot = HaltableRobot(rig.robot, self.halted)
+        self.source = RigSource(rig, max_steps=options.max_steps)
+        self._commands: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._closing = threading.Event()
+        self._lock = threading.Lock()
+        self._snap = DeploySnapshot(seed=options.seed)
+        self._thread: threading.Thread | None = None
+        self.seed = options.seed
+        self.results: list[RolloutResult] = []
+        self.log = Dataset.create(options.log_dir) if options.log_dir is not None else None
+        self._segmenter = None
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> DeploySession:
+        self._thread = threading.Thread(target=self._loop, name="sgdapp-deploy", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self, timeout: float = 15.0) -> None:
+        self.halted.set()
+        self._closing.set()
+        self._commands.put(("quit", None))
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._publish(mode="closed")
+
+    @property
+    def snapshot(self) -> DeploySnapshot:
+        with self._lock:
+            return self._snap
+
+    def _publish(self, **changes: Any) -> None:
+        with self._lock:
+            self._snap = replace(self._snap, **changes)
+
+    # -- commands --------------------------------------------------------------------------------
+    def prepare(self, seed: int | None = None) -> None:
+        """New scene (stand-in: reset to `seed`; real arm: go home) and show its first frame for masking."""
+        self._commands.put(("prepare", seed))
+
+    def run(self, labels: np.ndarray | None) -> None:
+        """Start the closed loop from an accepted first-frame mask (None with the oracle)."""
+        self._commands.put(("run", labels))
+
+    def halt(self) -> None:
+        self.halted.set()
+
+    def recover(self) -> None:
+        """Protective stop recovery on the real arm (the driver's unlock-and-restart sequence)."""
+        self._commands.put(("recover", None))
+
+    def segment(self, obs: Observation, points: list) -> np.ndarray:
+        """First-frame mask from clicks (click segmenter) or the renderer (oracle). UI thread; pure numpy."""
+        if self.options.mask == "oracle":
+            if obs.labels is None:
+                raise ValueError("the oracle mask needs the stand-in's renderer labels (--robot sim)")
+            return OracleLabeler().first(obs)
+        if self._segmenter is None:
+            from sgdapp.app.masking import make_segmenter
+
+            self._segmenter = make_segmenter("click")
+        return np.asarray(self._segmenter.segment(obs_frame(obs), points), np.int32)
+
+    # -- the control thread -------------------------------------------------------------------------
+    def _loop(self) -> None:
+        try:
+            while not self._closing.is_set():
+                try:
+                    cmd, arg = self._commands.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if cmd == "quit":
+                    break
+                try:
+                    self._handle(cmd, arg)
+                except Exception as exc:  # keep the session alive and say what happened
+                    log.exception("deploy command %s failed", cmd)
+                    self.rig.robot.stop()
+                    self._publish(mode="error", message=f"{type(exc).__name__}: {exc}", **self._fault(exc))
+        finally:
+            release = getattr(self.rig.camera, "release", None)
+            if release is not None:
+                release()
+
+    def _fault(self, exc: BaseException | str) -> dict[str, Any]:
+        text = str(exc)
+        if "ProtectiveStop" in text or type(exc).__name__ == "ProtectiveStopError":
+            from sgdapp.drivers.dashboard import PROTECTIVE_STOP_RECOVERY
+
+            return {"recovery": tuple(PROTECTIVE_STOP_RECOVERY), "robot_status": "PROTECTIVE STOP"}
+        return {}
+
+    def _handle(self, cmd: str, arg: Any) -> None:
+        if cmd == "prepare":
+            if arg is not None:
+                self.seed = int(arg)
+            self.halted.clear()
+            obs = self.source.reset(self.seed)
+            self._publish(mode="mask", obs=obs, labels=None, step=0, seed=self.seed, result=None, recovery=(),
+                          robot_status=self._robot_status(),
+                          message="click the task objects (enter accepts)" if self.options.mask == "click"
+                          else "oracle mask: enter starts")
+        elif cmd == "run":
+            self._run_episode(arg)
+        elif cmd == "recover":
+            fn = getattr(self.rig.robot, "recover_protective_stop", None)
+            if fn is None:
+                self._publish(message="this robot has no protective-stop recovery (the stand-in never stops)")
+                return
+            fn()
+            self._publish(mode="done", recovery=(), robot_status=self._robot_status(),
+                          message="protective stop cleared, program restarted; n starts a new episode")
+
+    def _robot_status(self) -> str:
+        dash = getattr(self.rig.robot, "dashboard", None)
+        if dash is None:
+            return "stand-in" if self.rig.kind == "sim" else ""
+        try:
+            return f"robot {dash.robot_mode()}  safety {dash.safety_mode()}"
+        except Exception as exc:  # the dashboard is informative only
+            return f"dashboard unavailable: {exc}"
+
+    def _run_episode(self, labels: np.ndarray | None) -> None:
+        opts = self.options
+        self.halted.clear()
+        self.robot.cycles_after_halt = 0
+        if opts.mask == "oracle":
+            labeler: Any = OracleLabeler()
+        else:
+            if labels is None or not np.any(labels > 0):
+                self._publish(message="the mask is empty: click at least one object")
+                return
+            from sgdapp.app.masking import make_tracker
+
+            labeler = TrackingLabeler(labels, make_tracker(opts.tracker))
+        writer = None
+        if self.log is not None:
+            lock = self.log.lock()
+            lock.__enter__()
+            info = EpisodeInfo(task=opts.task, robot=self.rig.kind, camera=self.rig.camera.info, teleop="policy",
+                               seed=self.seed, operator_note=f"deploy of {opts.checkpoint}",
+                               extra={"checkpoint": opts.checkpoint, "dry_run": opts.dry_run, "mask": opts.mask})
+            writer = self.log.begin_episode(info)
+        started = time.monotonic()
+        self._publish(mode="running", step=0, message="running: space stops the arm")
+
+        def on_step(rec: StepRecord) -> None:
+            if writer is not None:
+                writer.write(rec.obs, rec.action, qd=rec.obs.extras.get("qd"))
+            poll = rec.step % 10 == 0 and self.rig.kind != "sim"  # the dashboard is slow: 1 Hz is plenty
+            status = self._robot_status() if poll else self.snapshot.robot_status
+            self._publish(obs=rec.obs, labels=rec.obs.labels, step=rec.step + 1, robot_status=status,
+                          message=f"running {time.monotonic() - started:5.1f} s: space stops the arm")
+
+        success = self.rig.env.success if (self.rig.kind == "sim" and self.rig.env is not None) else None
+        streamer = StreamerConfig(period=float(self.rig.robot.period), box=self.source.streamer.config.box)
+        config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer)
+        result: RolloutResult | None = None
+        try:
+            result = run_episode(self.robot, self.rig.camera, self.policy, labeler, config, success=success,
+                                 on_step=on_step, should_stop=self.halted.is_set, dry_run=opts.dry_run)
+        finally:
+            if result is not None and self.halted.is_set() and (result.error is None or "HaltedError" in result.error):
+                result.error = "stopped by the operator"
+            if writer is not None:
+                ok = bool(result.success) if result is not None else False
+                note = (result.error or "") if result is not None else "interrupted"
+                entry = self.log.finish_episode(writer, success=ok, note=note)
+                self._publish(logged=[*self.snapshot.logged, entry.path])
+                lock.__exit__(None, None, None)
+        self.results.append(result)
+        self.source.streamer.reset(self.rig.robot.state().tcp)
+        fault = self._fault(result.error or "")
+        verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")
+        self._publish(mode="error" if fault else "done", result=result, episode=len(self.results),
+                      policy_ms=float(np.median(result.policy_ms)) if result.policy_ms else 0.0,
+                      robot_status=self._robot_status() if not fault else fault["robot_status"],
+                      recovery=fault.get("recovery", ()),
+                      message=f"episode {len(self.results)}: {verdict} after {result.steps} steps"
+                              f"{' (' + result.error + ')' if result.error else ''}; n: next scene, escape: quit")
+        self.seed += 1
