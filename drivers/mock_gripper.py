@@ -47,13 +47,14 @@ class GripperEmulator:
             self.vars["POS"] = round(min(1.0, max(0.0, g)) * 255)
             if self._moving:
                 goal = self._requested / 255.0
-                if abs(g - goal) < 1.5 / 255:
+                if self.vars["POS"] == self._requested:
                     self.vars["OBJ"] = 3
                     self._moving = False
                 elif abs(g - self._last) < 1e-6:
                     self._still += 1
-                    if self._still > 10:  # stalled before the goal: fingers meet an object
-                        self.vars["OBJ"] = 2 if goal > g else 1
+                    if self._still > 10:  # stopped: at the goal (within 2 counts) or on an object
+                        near = abs(g - goal) < 2.0 / 255
+                        self.vars["OBJ"] = 3 if near else (2 if goal > g else 1)
                         self._moving = False
                 else:
                     self._still = 0
