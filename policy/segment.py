@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -49,7 +50,7 @@ class Frame:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return int(self.depth.shape[0]), int(self.depth.shape[1])
+        return int(self.rgb.shape[0]), int(self.rgb.shape[1])
 
 
 @runtime_checkable
@@ -185,6 +186,33 @@ def table_height(points: np.ndarray, cfg: PlaneConfig = PlaneConfig()) -> tuple[
         return z, "known"
     n, a = best
     return (points - a) @ n, "ransac"
+
+
+def load_tensors(path: str | Path) -> dict[str, Any]:
+    """A state dict from a .safetensors file or a torch file, read with weights_only (never unpickles code).
+
+    For the optional learned backends (SAM, Cutie); torch is imported only here.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise SegmentError(f"{path}: no such checkpoint file")
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            sd = load_file(str(path))
+        else:
+            sd = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch and safetensors raise many types for a bad file
+        raise SegmentError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
+        sd = sd["model"]  # some training scripts wrap the state dict
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise SegmentError(f"{path}: not a state dict of tensors")
+    return sd
 
 
 # --- label images ------------------------------------------------------------------------

@@ -125,3 +125,17 @@ def test_parse_points_numbers_objects_in_click_order():
     assert parse_episodes("0,2,5-7,2") == [0, 2, 5, 6, 7]
     with pytest.raises(CliError):
         parse_episodes("3-1")
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--segmenter", "sam"], "not a SAM or MobileSAM checkpoint"),
+    (["--tracker", "cutie"], "not a Cutie checkpoint"),
+])
+def test_checkpoint_of_the_wrong_model(ds, tmp_path, capsys, argv, message):
+    import torch
+
+    wrong = tmp_path / "wrong.pt"
+    torch.save(torch.nn.Linear(2, 2).state_dict(), wrong)
+    assert main(["mask", str(ds), "--headless", "--points", "10,10", *argv, "--checkpoint", str(wrong)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
