@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 
 import numpy as np
@@ -174,11 +173,35 @@ def test_stop_is_fast_in_wall_time(tmp_path):
 
         src = RigSource(rig)
         src.reset(0)
-        loop = asyncio.new_event_loop()
-        loop.close()
         src.halt()
         src.step(Action(np.array([0.05, 0, 0]), 0.0))
         assert src.cycles_after_halt == 0
         assert np.allclose(rig.robot.state().qd, 0, atol=0.05)
     finally:
         rig.close()
+
+
+async def test_camera_that_stops_sending_keeps_the_episode(session, tmp_path):
+    from sgdapp.drivers.realsense import CameraTimeoutError
+
+    cam = session.rig.camera
+    real_read = cam.read
+    reads = {"n": 0}
+
+    def read():
+        if session.snapshot.mode == "recording":
+            reads["n"] += 1
+            if reads["n"] > 5:
+                raise CameraTimeoutError("RealSense 222 sent no frame in 1000 ms")
+        return real_read()
+
+    cam.read = read
+    app = SgdApp(lambda: RecordScreen(session))
+    async with app.run_test(size=(100, 36)) as pilot:
+        await wait_for(pilot, lambda: session.snapshot.mode == "idle")
+        await pilot.press("enter")
+        await wait_for(pilot, lambda: session.snapshot.mode == "error")
+        assert "sent no frame" in session.snapshot.message and "kept" in session.snapshot.message
+        await wait_for(pilot, lambda: "sent no frame" in str(app.screen.query_one("#state").render()))
+    e = Dataset.open(tmp_path / "ds").entries[0]
+    assert e.complete is False and e.frames >= 4
