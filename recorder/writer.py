@@ -126,7 +126,12 @@ class EpisodeWriter:
         self._q: queue.Queue = queue.Queue(maxsize=self.config.queue_size)
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[self.config.compression]
-        self._fh = open(self.path, "xb")  # noqa: SIM115 - never overwrite an existing episode; closed in close()
+        try:  # "x": never overwrite an existing episode
+            self._fh = open(self.path, "xb")  # noqa: SIM115 - closed in close()/abort()
+        except FileExistsError:
+            raise
+        except OSError as exc:
+            raise RecorderError(f"{self.path}: cannot create the episode file: {exc.strerror}") from exc
         self._mcap = Writer(self._fh, chunk_size=self.config.chunk_bytes, compression=comp)
         self._mcap.start(profile=ch.PROFILE, library=f"sgdapp {info.app_version}")
         self._ids: dict[str, int] = {}
