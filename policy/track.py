@@ -39,9 +39,10 @@ class ReprojectConfig:
     visible_tol: float = 0.012  # m: a projected point is seen when the new depth is within this
     search_px: int = 4  # px: how far an unmodelled motion may carry an object between frames
     max_points: int = 3000  # per object, subsampled at random (the mask is rebuilt from pixels anyway)
-    keep_ratio: float = 0.5  # a new view smaller than this share of the expected one is merged, not swapped
+    keep_ratio: float = 0.5  # a view smaller than this share of the expected one may mean the object moved away
     palette_size: int = 4  # colour clusters per object
     colour_gate: float = 22.0  # Lab distance to the nearest cluster beyond which a pixel is not the object
+    recover_radius: float = 0.15  # m: how far from its last place a lost object is looked for
     seed: int = 0
 
 
@@ -55,6 +56,7 @@ class TrackedObject:
     palette: np.ndarray  # (k, 3) CIELAB cluster centres of its first mask: the colours it may have
     attached: bool = False
     area: int = 0  # pixels in the last mask
+    tablelike: bool = False  # its colours are the table's (then the table-colour filter is off)
 
 
 def palette(lab: np.ndarray, k: int) -> np.ndarray:
@@ -104,7 +106,8 @@ class ReprojectTracker:
             pts = scene.points[good]
             raised = bool(np.count_nonzero(scene.off[m]) > 0.5 * np.count_nonzero(m))
             self.objects[k] = TrackedObject(self._subsample(pts), raised, scene.lab[m].mean(axis=0),
-                                            palette(scene.lab[m], self.config.palette_size), area=int(m.sum()))
+                                            palette(scene.lab[m], self.config.palette_size), area=int(m.sum()),
+                                            tablelike=bool(np.count_nonzero(scene.tablelike[m]) > 0.5 * m.sum()))
         if frame.tcp is not None and frame.gripper is not None and frame.gripper > self.config.grasp_threshold:
             self._attach_near(np.asarray(frame.tcp)[:3, 3])  # started mid-grasp (deployment)
         self._prev = frame
@@ -151,26 +154,38 @@ class ReprojectTracker:
             out[k] = obj.points
         return out
 
-    def _seed(self, frame: Frame, pts: np.ndarray) -> tuple[np.ndarray, int]:
-        """Pixels where the moved points are seen in the new frame, and how many were expected."""
+    def _seed(self, frame: Frame, pts: np.ndarray) -> tuple[np.ndarray, int, float, np.ndarray]:
+        """Where the moved points are seen in the new frame.
+
+        Returns the seed mask, how many pixels were expected, the share of points the camera now
+        sees *through* (the object left that place), and which points to keep in the model:
+        those hidden behind something nearer or outside the view, since nothing contradicts them.
+        """
         h, w = frame.shape
         seed = np.zeros((h, w), bool)
         if len(pts) == 0:
-            return seed, 0
+            return seed, 0, 0.0, np.zeros(0, bool)
         uv, z = project(pts, frame.K, frame.T_base_camera)
-        u = np.round(uv[:, 0]).astype(int)
-        v = np.round(uv[:, 1]).astype(int)
+        keep = np.ones(len(pts), bool)
+        with np.errstate(invalid="ignore"):
+            u = np.round(uv[:, 0])
+            v = np.round(uv[:, 1])
         inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        u, v, z = u[inside], v[inside], z[inside]
+        idx = np.flatnonzero(inside)
+        u, v, z = u[idx].astype(int), v[idx].astype(int), z[idx]
         expected = np.zeros((h, w), bool)
         expected[v, u] = True
         d = np.asarray(frame.depth)[v, u]
-        seen = (d > 0) & (np.abs(d - z) < self.config.visible_tol)
+        tol = self.config.visible_tol
+        seen = (d > 0) & (np.abs(d - z) < tol)
+        through = (d > 0) & (d > z + tol)
+        keep[idx[seen | through]] = False  # seen again (replaced by this frame's pixels) or disproved
+        gone = float(np.count_nonzero(through)) / max(len(z), 1)
         seed[v[seen], u[seen]] = True
         k = np.ones((3, 3), np.uint8)
         seed = cv2.morphologyEx(seed.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
         n_exp = int(cv2.morphologyEx(expected.astype(np.uint8), cv2.MORPH_CLOSE, k).sum())
-        return seed, n_exp
+        return seed, n_exp, gone, keep
 
     def _resegment(self, scene: Scene, obj: TrackedObject, seed: np.ndarray, taken: np.ndarray) -> np.ndarray:
         """Grow the projected seed to what this frame shows: whole surfaces for raised objects,
@@ -184,6 +199,8 @@ class ReprojectTracker:
         # without this gate a grasped object slowly absorbs the gripper that moves with it.
         foreign = np.zeros_like(near)
         foreign[near] = palette_distance(scene.lab[near], obj.palette) > cfg.colour_gate
+        if not obj.tablelike:  # the table's own shaded sides (in a hole, at an edge) are not the object
+            foreign |= near & scene.tablelike
         seed = seed & ~foreign
         bg = taken | foreign
         grown = seed.copy()
@@ -206,9 +223,36 @@ class ReprojectTracker:
             bg |= scene.off & ~seed
         grown &= ~bg
         core = cv2.erode(seed.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~bg
-        mask = grabcut_refine(scene, grown, core, bg, obj.raised, cfg.segment)
+        # GrabCut may only add: where the moved points are seen again, at the same depth and in the
+        # object's colours, the object still is (a dark gripper beside a dark tray fools GrabCut).
+        mask = grabcut_refine(scene, grown, core, bg, obj.raised, cfg.segment) | seed
         mask &= ~bg
         return keep_connected(mask, (), grown)
+
+    def _recover(self, scene: Scene, obj: TrackedObject, taken: np.ndarray) -> np.ndarray:
+        """The region of the object's colours closest to its last position (within recover_radius)."""
+        cfg = self.config
+        valid = np.isfinite(scene.height) & ~taken
+        gate = np.zeros_like(valid)
+        gate[valid] = palette_distance(scene.lab[valid], obj.palette) < cfg.colour_gate
+        gate = cv2.morphologyEx(gate.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(gate, connectivity=8)
+        if n <= 1 or len(obj.points) == 0:
+            return np.zeros_like(valid)
+        last = np.median(obj.points, axis=0)
+        best, best_score = 0, 0.0
+        for c in range(1, n):
+            area = int(stats[c, cv2.CC_STAT_AREA])
+            if area < max(4, 0.2 * obj.area) or area > 4 * max(obj.area, 1):
+                continue
+            centre = np.median(scene.points[comp == c], axis=0)
+            d = float(np.linalg.norm(centre - last))
+            if d > cfg.recover_radius:
+                continue
+            score = np.exp(-d / (0.5 * cfg.recover_radius)) * np.exp(-abs(np.log(area / max(obj.area, 1))))
+            if score > best_score:
+                best, best_score = c, score
+        return comp == best if best else np.zeros_like(valid)
 
     def track(self, frame: Frame) -> np.ndarray:
         if self._prev is None:
@@ -220,17 +264,25 @@ class ReprojectTracker:
         taken = np.zeros(frame.shape, bool)
         for k in sorted(self.objects):
             obj = self.objects[k]
-            seed, expected = self._seed(frame, predicted[k])
+            seed, expected, gone, keep = self._seed(frame, predicted[k])
             m = self._resegment(scene, obj, seed & ~taken, taken)
+            if m.sum() < self.config.keep_ratio * max(expected, 1) and gone > 0.5:
+                # It moved away faster than the search window (a cube dropping into a hole): look for
+                # its colours near where it was, and re-segment from there.
+                found = self._recover(scene, obj, taken)
+                if found.any():
+                    obj.raised = bool(np.count_nonzero(scene.off[found]) > 0.5 * found.sum())
+                    m = self._resegment(scene, obj, found, taken)
+                    keep[:] = False
             masks[k] = m
             taken |= m
-            area = int(m.sum())
+            # The model is what this frame shows plus what is hidden (behind the gripper, under another
+            # object), so a covered object comes back whole when it is uncovered.
             new_pts = scene.points[m & np.isfinite(scene.height)]
-            # Mostly hidden (behind the gripper, under another object): keep what we knew rather
-            # than shrink the model to the sliver in view, so the object comes back when uncovered.
-            if area >= self.config.keep_ratio * max(expected, 1) or len(obj.points) == 0:
-                obj.points = self._subsample(new_pts)
-            obj.area = max(area, 1) if area else obj.area
+            if len(new_pts) or not keep.all():
+                obj.points = self._subsample(np.concatenate([obj.points[keep], new_pts]))
+            if m.any():
+                obj.area = int(m.sum())
         self._prev = frame
         return compose(masks, frame.shape)
 
