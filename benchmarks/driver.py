@@ -45,7 +45,7 @@ def _mock_process(version: tuple[int, int, int, int], backend: str, conn, second
 
 
 def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -> dict[str, float]:
-    from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
+    from sgdapp.drivers.ur5e import ControlProgramError, UR5eConfig, UR5eRobot
 
     parent, child = mp.Pipe()
     proc = mp.get_context("spawn").Process(target=_mock_process, args=(version, backend, child, seconds))
@@ -61,12 +61,18 @@ def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -
             cpu0, wall0 = time.process_time(), time.monotonic()
             last = time.monotonic()
             i = 0
+            trips = 0
             while time.monotonic() - wall0 < seconds:
                 q = q0.copy()
                 q[0] += 0.2 * np.sin(2 * np.pi * 0.25 * i / freq)
-                robot.servo_joints(q)
-                sent[robot._seq] = time.monotonic()
-                st = robot.sync()
+                try:
+                    robot.servo_joints(q)
+                    sent[robot._seq] = time.monotonic()
+                    st = robot.sync()
+                except ControlProgramError:  # this process was starved past the watchdog
+                    trips += 1
+                    last = time.monotonic()
+                    continue
                 now = time.monotonic()
                 periods.append(now - last)
                 stamps.append(st.t)
@@ -89,7 +95,7 @@ def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -
             "max": float(p.max()), "missed": missed, "missed_pct": 100.0 * missed / max(1, len(p) + missed),
             "lat_p50": float(np.percentile(lat_ms, 50)) if len(lat_ms) else float("nan"),
             "lat_p99": float(np.percentile(lat_ms, 99)) if len(lat_ms) else float("nan"),
-            "cpu_pct": 100.0 * cpu, "mock_overruns": overruns}
+            "cpu_pct": 100.0 * cpu, "mock_overruns": overruns, "wd_trips": trips}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,15 +110,22 @@ def main(argv: list[str] | None = None) -> int:
         med = {k: statistics.median(r[k] for r in results) for k in results[0]}
         rows.append(med)
     head = (f"{'rate':>6} {'cycles':>7} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'missed':>7} "
-            f"{'miss %':>7} {'lat p50':>8} {'lat p99':>8} {'cpu %':>6} {'mock ovr':>8}")
+            f"{'miss %':>7} {'lat p50':>8} {'lat p99':>8} {'cpu %':>6} {'mock ovr':>8} {'wd trips':>8}")
     print(f"driver benchmark: backend={args.backend}, {args.runs} runs x {args.seconds:g} s, median per column")
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['hz']:>4.0f}Hz {r['cycles']:>7.0f} {r['p50']:>7.3f} {r['p99']:>7.3f} {r['max']:>7.2f} "
               f"{r['missed']:>7.0f} {r['missed_pct']:>7.2f} {r['lat_p50']:>8.3f} {r['lat_p99']:>8.3f} "
-              f"{r['cpu_pct']:>6.1f} {r['mock_overruns']:>8.0f}")
-    print("lat = new target sent -> mock servo command (ms); cpu = driver process CPU / wall")
+              f"{r['cpu_pct']:>6.1f} {r['mock_overruns']:>8.0f} {r['wd_trips']:>8.0f}")
+    print("lat = new target sent -> mock servo command (ms); cpu = driver process CPU / wall;")
+    print("mock ovr = cycles the mock lost to scheduling; wd trips = watchdog halts (client starved > 100 ms)")
+    try:
+        import os
+
+        print(f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    except OSError:
+        pass
     return 0
 
 

@@ -15,6 +15,7 @@ from sgdapp.app.cli import main
 from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox
 from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
+from sgdapp.drivers.urscript import ProgramConfig
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -44,7 +45,9 @@ def test_cli_mock_serves_our_driver() -> None:
     try:
         line = proc.stdout.readline()
         assert f"RTDE {30004 + off}" in line, proc.stderr.read() if proc.poll() is not None else line
-        with UR5eRobot(UR5eConfig.for_ports(MockPorts().offset(off), power_on=True)) as robot:
+        cfg = UR5eConfig.for_ports(MockPorts().offset(off), power_on=True, sync_timeout=2.0,
+                                   program=ProgramConfig(watchdog=0.5))
+        with UR5eRobot(cfg) as robot:
             q0 = robot.state().q.copy()
             for i in range(100):
                 robot.servo_joints(q0 + np.array([0.001 * i, 0, 0, 0, 0, 0]))
@@ -71,7 +74,8 @@ def test_mock_backed_by_the_stand_in_moves_the_sim_arm() -> None:
     mock = MockURController(env.robot, MockConfig(ports=MockPorts.ephemeral(), powered=True),
                             ik=env.kinematics.ik).start()
     try:
-        with UR5eRobot(UR5eConfig.for_ports(mock.ports)) as robot:
+        cfg = UR5eConfig.for_ports(mock.ports, sync_timeout=2.0, program=ProgramConfig(watchdog=0.5))
+        with UR5eRobot(cfg) as robot:
             start = robot.state().tcp
             np.testing.assert_allclose(start, env.robot.state().tcp, atol=1e-6)
             p0 = start[:3, 3]

@@ -17,7 +17,7 @@ from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig
 from sgdapp.drivers.rtde_client import RTDEConnectionError, RTDEError
 from sgdapp.drivers.ur5e import ControlProgramError, ProtectiveStopError, UR5eConfig, UR5eRobot
-from sgdapp.drivers.urscript import ProgramState
+from sgdapp.drivers.urscript import ProgramConfig, ProgramState
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -31,6 +31,10 @@ def mock() -> MockURController:
 
 
 def _robot(m: MockURController, **kw: object) -> UR5eRobot:
+    # Tests that are not about the watchdog use a longer one (and a patient sync), so a CI
+    # machine that starves this process for 100 ms does not halt the arm mid-test.
+    kw.setdefault("program", ProgramConfig(watchdog=0.5))
+    kw.setdefault("sync_timeout", 2.0)
     return UR5eRobot(UR5eConfig.for_ports(m.ports, power_on=True, **kw))
 
 
@@ -134,7 +138,7 @@ def test_watchdog_stops_arm_when_client_is_killed(mock: MockURController) -> Non
 
 
 def test_watchdog_reported_to_a_slow_client(mock: MockURController) -> None:
-    with _robot(mock, use_gripper=False) as robot:
+    with _robot(mock, use_gripper=False, program=ProgramConfig(watchdog=0.1)) as robot:
         q = robot.state().q
         robot.servo_joints(q)
         time.sleep(0.3)  # the client stops writing for longer than the watchdog
@@ -184,8 +188,11 @@ def test_protective_stop_surfaced_and_recovered(mock: MockURController) -> None:
 def test_bad_joint_targets_refused_before_sending(mock: MockURController, bad: np.ndarray) -> None:
     with _robot(mock, use_gripper=False) as robot:
         q = robot.state().q
-        robot.servo_joints(q)
-        robot.sync()
+        deadline = time.monotonic() + 2.0
+        while not mock.program.servo_log:  # until the controller has servoed a good target
+            assert time.monotonic() < deadline
+            robot.servo_joints(q)
+            robot.sync()
         sent = mock.program.servo_log[-1][0]
         with pytest.raises(RobotError):
             robot.servo_joints(bad)
@@ -265,7 +272,11 @@ def test_lost_connection_mid_motion_stops_arm(mock: MockURController) -> None:
                 robot.sync()
                 if i == 100:
                     mock.drop_connections()
-        time.sleep(0.25)  # watchdog (100 ms) plus deceleration
+        deadline = time.monotonic() + 3.0
+        while mock.program.state != ProgramState.HALT_WATCHDOG:  # the controller's watchdog
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.1)  # braking
         still = mock.robot_state().q.copy()
         time.sleep(0.1)
         np.testing.assert_allclose(mock.robot_state().q, still, atol=1e-9)
