@@ -38,24 +38,35 @@ def expert_episode(task: str, seed: int, frames: int):
     return out
 
 
+_EPISODES: dict[str, list] = {}
+
+
+def episode(task: str) -> list:
+    if task not in _EPISODES:
+        _EPISODES[task] = expert_episode(task, 0, 60)
+    return _EPISODES[task]
+
+
 @pytest.fixture(scope="module")
 def pick_place():
-    return expert_episode("pick-place", 0, 60)
+    return episode("pick-place")
 
 
-@pytest.mark.parametrize("jpeg", [False, True], ids=["rendered", "as-recorded"])
-def test_reproject_tracker_holds_iou_after_50_frames(pick_place, jpeg):
-    """Frame 50 of pick-place: the cube is in the closed gripper, carried to the target."""
-    first = pick_place[0]
+@pytest.mark.parametrize("task,jpeg", [("pick-place", False), ("pick-place", True), ("shelf-place", True)],
+                         ids=["pick-place-rendered", "pick-place-as-recorded", "shelf-place-as-recorded"])
+def test_reproject_tracker_holds_iou_after_50_frames(task, jpeg):
+    """Frame 50: the cube is in the closed gripper, carried to the target (or the shelf)."""
+    frames = episode(task)
+    first = frames[0]
     clicks = [ClickPoint(*interior(first.labels == k), True, k) for k in (1, 2)]
     labels = ClickSegmenter().segment(frame_of(first, jpeg), clicks)
     tracker = ReprojectTracker()
     assert isinstance(tracker, Tracker)
     tracker.start(frame_of(first, jpeg), labels)
     ious = []
-    for obs in pick_place[1:51]:
+    for obs in frames[1:51]:
         ious.append(label_ious(tracker.track(frame_of(obs, jpeg)), obs.labels, [1, 2]))
-    assert pick_place[50].gripper > 0.2, "frame 50 should show the cube held"
+    assert frames[50].gripper > 0.2, "frame 50 should show the cube held"
     assert min(ious[-1].values()) >= 0.7, ious[-1]
     assert np.mean([min(i.values()) for i in ious]) >= 0.8
 
