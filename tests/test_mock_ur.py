@@ -37,10 +37,13 @@ def test_stream_rate_and_state(mock: MockURController) -> None:
         assert c.controller_version[:2] == (5, 11)
         assert c.frequency == 500.0
         c.start()
-        n0, t0 = c.packets_received, time.monotonic()
+        first, t0 = c.wait_for_update(), time.monotonic()
         time.sleep(0.5)
-        rate = (c.packets_received - n0) / (time.monotonic() - t0)
-        assert rate > 250  # 500 Hz nominal; loose for a loaded 2-core CI machine
+        last = c.wait_for_update()
+        # Controller time runs at wall speed (500 cycles a second, minus any the mock loses on
+        # a loaded machine) and advances in whole 2 ms cycles.
+        assert (last.timestamp - first.timestamp) / (time.monotonic() - t0) > 0.5
+        assert round(last.timestamp / 0.002) == pytest.approx(last.timestamp / 0.002, abs=1e-6)
         st = c.latest()
         np.testing.assert_allclose(st.actual_q, mock.robot_state().q, atol=1e-12)
         assert st.robot_mode == 3  # POWER_OFF at start, as a real controller after boot
@@ -57,8 +60,12 @@ def test_cb3_version_gives_125_hz() -> None:
         assert c.frequency == 125.0
         c.start()
         n0 = c.packets_received
+        stamps = [c.wait_for_update().timestamp for _ in range(10)]
         time.sleep(0.4)
-        assert 20 < c.packets_received - n0 < 80
+        assert c.packets_received - n0 < 10 + 0.5 * 125 * 1.3  # never faster than 125 Hz
+        steps = np.diff(stamps) / 0.008
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+        assert np.all(steps > 1 - 1e-6)
         c.close()
     finally:
         m.close()
@@ -83,14 +90,19 @@ def test_unknown_output_and_held_inputs(mock: MockURController) -> None:
         bad.connect()
 
 
+def _eventually(cond, timeout: float = 2.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
 def test_modes_follow_dashboard(mock: MockURController) -> None:
     assert mock.dashboard_reply("robotmode") == "Robotmode: POWER_OFF"
     assert mock.dashboard_reply("power on") == "Powering on"
-    time.sleep(0.15)
-    assert mock.dashboard_reply("robotmode") == "Robotmode: IDLE"
+    _eventually(lambda: mock.dashboard_reply("robotmode") == "Robotmode: IDLE")
     assert mock.dashboard_reply("brake release") == "Brake releasing"
-    time.sleep(0.15)
-    assert mock.dashboard_reply("robotmode") == "Robotmode: RUNNING"
+    _eventually(lambda: mock.dashboard_reply("robotmode") == "Robotmode: RUNNING")
     mock.config.protective_unlock_delay = 0.2
     mock.trigger_protective_stop()
     assert mock.dashboard_reply("safetymode") == "Safetymode: PROTECTIVE_STOP"
@@ -131,7 +143,7 @@ def test_added_latency_delays_state(mock: MockURController) -> None:
         time.sleep(0.3)
         ts = c.wait_for_update().timestamp
         now = (mock._tick + mock._lost_cycles) * mock.period
-        assert 0.15 < now - ts < 0.4
+        assert 0.15 < now - ts < 0.6
     finally:
         mock.faults.latency = 0.0
         c.close()

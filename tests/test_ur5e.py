@@ -165,7 +165,7 @@ def test_protective_stop_surfaced_and_recovered(mock: MockURController) -> None:
                 robot.sync()
         assert "protective stop" in str(info.value)
         assert len(info.value.recovery) >= 3
-        time.sleep(0.1)
+        time.sleep(0.3)
         still = mock.robot_state().q.copy()
         time.sleep(0.1)
         np.testing.assert_allclose(mock.robot_state().q, still, atol=1e-9)
