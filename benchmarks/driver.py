@@ -98,12 +98,55 @@ def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -
             "cpu_pct": 100.0 * cpu, "mock_overruns": overruns, "wd_trips": trips}
 
 
+def micro(n: int = 5000) -> list[tuple[str, float]]:
+    """Per-call CPU time (us) of the pieces of one control cycle, in this process."""
+    from sgdapp.drivers import rtde_protocol as rp
+    from sgdapp.drivers.mock_backend import KinematicArm
+    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+    from sgdapp.drivers.motion import MotionStreamer, StreamerConfig
+    from sgdapp.drivers.rtde_client import STATE_OUTPUTS, ControllerState
+    from sgdapp.drivers.urscript import Registers
+
+    regs = Registers()
+    names = (*STATE_OUTPUTS, *regs.output_names())
+    out = rp.Recipe(1, names, tuple(rp.OUTPUT_TYPES[k] for k in names))
+    inp = rp.Recipe(1, tuple(regs.input_names()), tuple(rp.INPUT_TYPES[k] for k in regs.input_names()))
+    mock = MockURController(KinematicArm(), MockConfig(ports=MockPorts.ephemeral(), powered=True))
+    snapshot = mock._snapshot
+    packet = rp.pack_data(out, snapshot)
+    values = {k: (0.5 if t == "DOUBLE" else 1) for k, t in zip(inp.names, inp.types, strict=True)}
+    streamer = MotionStreamer(StreamerConfig(), KinematicArm().state().tcp)
+
+    def retarget(i: int) -> None:
+        if i % 50 == 0:  # a new 10 Hz target every 50 cycles
+            streamer.set_target(streamer.position[:3] + 0.01 * np.array([np.sin(i), np.cos(i), 0.0]))
+        streamer.step()
+
+    cases = [
+        ("parse state package (driver)", lambda i: ControllerState.from_values(
+            out.unpack(rp.PacketParser().feed(packet)[0].payload), 0.0)),
+        ("pack input package (driver)", lambda i: rp.pack_data(inp, values)),
+        ("Ruckig streamer step", retarget),
+        ("mock cycle, kinematic arm, no client", lambda i: mock._cycle()),
+    ]
+    rows = []
+    for name, fn in cases:
+        t0 = time.process_time()
+        for i in range(n):
+            fn(i)
+        rows.append((name, 1e6 * (time.process_time() - t0) / n))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--backend", choices=("kinematic", "sim"), default="kinematic")
     args = ap.parse_args(argv)
+    print("per-call CPU time, this process (us):")
+    for name, us in micro():
+        print(f"  {name:<40} {us:8.1f}")
     rows = []
     for version in ((5, 11, 1, 108318), (3, 15, 7, 106331)):
         results = [run_once(version, args.seconds, args.backend) for _ in range(args.runs)]
