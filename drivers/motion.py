@@ -155,11 +155,12 @@ class MotionStreamer:
         box = self.config.box
         lo, hi = np.asarray(box.lo), np.asarray(box.hi)
         goal = self._target.copy()
-        for _ in range(max(1, self.config.box_iterations)):
-            self._inp.target_position = goal.tolist()
-            result = self._otg.update(self._inp, self._out)
-            if result not in (Result.Working, Result.Finished):
-                raise RobotError(f"Ruckig failed: {result}")
+        for it in range(max(1, self.config.box_iterations)):
+            result, used = self._update(goal)
+            if it == 0 and not np.array_equal(used, goal):
+                # Keep the nudged goal from now on: alternating between the two replans every cycle.
+                self._target = used.copy()
+            goal = used
             ext = self._out.trajectory.position_extrema
             over = np.array([max(0.0, ext[i].max - hi[i]) for i in range(3)])
             under = np.array([max(0.0, lo[i] - ext[i].min) for i in range(3)])
@@ -167,6 +168,27 @@ class MotionStreamer:
                 break
             goal[:3] = np.clip(goal[:3] - over + under, lo, hi)
         self._finished = result == Result.Finished and np.allclose(goal, self._target)
+
+    def _update(self, goal: np.ndarray) -> tuple[Result, np.ndarray]:
+        """One Ruckig update towards `goal`.
+
+        Ruckig 0.19 raises on a few exact boundary profiles (from rest, a displacement of
+        exactly 2 j t^3, e.g. 2 cm with a = 1 and j = 10). Moving the goal a micrometre towards
+        the current position steps off that case and stays inside the box (both are in it).
+        """
+        for k in range(4):
+            nudge = 0.0 if k == 0 else 1e-6 * 10 ** (k - 1)
+            trial = goal - nudge * np.sign(goal - self._pos)
+            self._inp.target_position = trial.tolist()
+            try:
+                result = self._otg.update(self._inp, self._out)
+            except Exception as exc:  # RuckigError is not importable as a class in every build
+                last: Exception = exc
+                continue
+            if result not in (Result.Working, Result.Finished):
+                raise RobotError(f"Ruckig failed: {result}")
+            return result, trial
+        raise RobotError(f"Ruckig failed for target {goal.tolist()}: {last}")
 
     def pose(self) -> np.ndarray:
         T = np.eye(4)

@@ -23,7 +23,7 @@ from sgdapp.drivers.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, 
 from sgdapp.drivers.interfaces import RobotError, RobotState, UnreachableTargetError
 from sgdapp.drivers.robotiq import RobotiqConfig, RobotiqGripper
 from sgdapp.drivers.rtde_client import ControllerState, RTDEClient, RTDEConfig
-from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
+from sgdapp.drivers.transforms import matrix_to_pose, matrix_to_rotvec, pose_to_matrix
 from sgdapp.drivers.urscript import Mode, ProgramConfig, ProgramState
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,8 @@ class UR5eConfig:
     use_dashboard: bool = True
     use_gripper: bool = True
     max_joint_jump: float = 0.25  # rad: a servo target this far from the arm is refused
+    max_tcp_jump: float = 0.05  # m: a TCP target this far from the TCP is refused
+    max_tcp_turn: float = 0.5  # rad: likewise for the TCP orientation
     finger_stroke: float = 0.085  # m, 2F-85; fingertips are placed either side of the TCP
 
     @staticmethod
@@ -347,7 +349,14 @@ class UR5eRobot:
             self._refuse("TCP target rotation is not a rotation matrix", UnreachableTargetError)
         pose = matrix_to_pose(T)
         with self._lock:
-            self._prepare_servo()
+            st = self._prepare_servo()
+            here = pose_to_matrix(st.actual_tcp_pose)
+            dist = float(np.linalg.norm(T[:3, 3] - here[:3, 3]))
+            turn = float(np.linalg.norm(matrix_to_rotvec(T[:3, :3] @ here[:3, :3].T)))
+            if dist > self.config.max_tcp_jump or turn > self.config.max_tcp_turn:
+                self._refuse(f"TCP target {dist * 1000:.0f} mm / {np.degrees(turn):.0f} deg from the TCP "
+                             f"(limits {self.config.max_tcp_jump * 1000:.0f} mm, "
+                             f"{np.degrees(self.config.max_tcp_turn):.0f} deg): stream intermediate targets")
             self._write(Mode.SERVO_TCP, pose)
             self._last_target = pose
             self._mode = Mode.SERVO_TCP

@@ -115,3 +115,18 @@ def test_box_and_limits_validated() -> None:
         WorkspaceBox(lo=(0, 0, 1), hi=(1, 1, 0))
     with pytest.raises(ValueError):
         MotionLimits(velocity=float("nan"))
+
+
+@pytest.mark.parametrize("d", [0.02, 0.4 + 0.02 - 0.4, 2 * 10 * 0.1**3])
+def test_ruckig_boundary_profiles_do_not_fail(d: float) -> None:
+    # Ruckig 0.19 raises on these exact displacements from rest (a = 1, j = 10); we step off them.
+    cfg = StreamerConfig(limits=MotionLimits(velocity=0.25, acceleration=1.0, jerk=10.0))
+    for axis in range(3):
+        s = MotionStreamer(cfg, _start())
+        goal = _start()[:3, 3].copy()
+        goal[axis] += d
+        s.set_target(goal)
+        for _ in range(2000):
+            s.step()
+        assert s.finished
+        np.testing.assert_allclose(s.position[:3], goal, atol=2e-6)

@@ -214,11 +214,25 @@ def test_far_jump_and_bad_pose_refused(mock: MockURController) -> None:
         with pytest.raises(UnreachableTargetError):
             robot.servo_tcp(bad)
         far = robot.state().tcp.copy()
+        far[:3, 3] += [0.06, 0.0, 0.0]
+        with pytest.raises(RobotError, match="stream intermediate targets"):
+            robot.servo_tcp(far)
+        turned = robot.state().tcp.copy()
+        c, s = np.cos(0.6), np.sin(0.6)
+        turned[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ turned[:3, :3]
+        with pytest.raises(RobotError, match="stream intermediate targets"):
+            robot.servo_tcp(turned)
+
+
+def test_unreachable_tcp_target_halts_on_the_controller(mock: MockURController) -> None:
+    with _robot(mock, use_gripper=False, max_tcp_jump=10.0) as robot:
+        far = robot.state().tcp.copy()
         far[:3, 3] = [3.0, 0.0, 0.5]  # far beyond the UR5e's reach
         robot.servo_tcp(far)
         with pytest.raises(UnreachableTargetError):
-            for _ in range(10):
+            for _ in range(50):
                 robot.sync()
+        assert mock.program.state == ProgramState.HALT_IK
 
 
 def _free_port() -> int:
