@@ -84,7 +84,7 @@ def record_episode(ds: Dataset, source: StepSource, operator: Operator, info: Ep
             if done_at is not None and frame >= done_at + extra_steps:
                 break
     except BaseException as exc:
-        writer.event("stop", reason=type(exc).__name__)
+        writer.event("note", interrupted_by=type(exc).__name__)
         try:
             ds.finish_episode(writer, success=False, note=f"interrupted: {type(exc).__name__}: {exc}")
         except Exception:

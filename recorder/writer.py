@@ -240,8 +240,7 @@ class EpisodeWriter:
         if self._closed:
             return
         self._closed = True
-        self._q.put(_STOP)
-        self._thread.join()
+        self._stop_thread()
         self._fh.close()
 
     def __enter__(self) -> EpisodeWriter:
@@ -258,7 +257,18 @@ class EpisodeWriter:
         if self._error is not None:
             err, self._error = self._error, None
             self._closed = True
+            self._stop_thread()  # the thread only drains after an error; end it and release the file
+            self._fh.close()
             raise RecorderError(f"{self.path}: writing failed: {err}") from err
+
+    def _stop_thread(self) -> None:
+        while self._thread.is_alive():
+            try:
+                self._q.put(_STOP, timeout=0.1)
+                break
+            except queue.Full:
+                continue
+        self._thread.join()
 
     def _check(self, obs: Observation, action: Action | None) -> None:
         H, W = self._shape

@@ -264,5 +264,6 @@ def test_writer_thread_failure_is_raised_with_the_file_name(tmp_path, monkeypatc
         while time.monotonic() < deadline:
             w.write(fake_obs(11), fake_action(11))
             time.sleep(0.02)
+    assert not w._thread.is_alive() and w._fh.closed  # nothing left running after the error
     with EpisodeReader(path) as ep:
         assert len(ep) == 10
