@@ -45,7 +45,7 @@ class ClickConfig:
     grabcut_iters: int = 3
     margin: int = 10  # px of context around the seed that GrabCut sees
     click_radius: int = 2  # px: clicks are painted as small discs of certain fore/background
-    table_sigma: float = 3.0  # chroma distance (Mahalanobis) within which a sunken surface is table
+    table_sigma: float = 4.0  # chroma distance (Mahalanobis) within which a sunken surface is table
     refine: bool = True
 
 

@@ -33,7 +33,8 @@ from sgdapp.policy.segment_click import ClickConfig, Scene, analyse, grabcut_ref
 class ReprojectConfig:
     """Motion model and consistency thresholds of the reprojection tracker."""
 
-    segment: ClickConfig = field(default_factory=ClickConfig)
+    # The table-colour filter only ever removes pixels here, so it is kept tighter than at click time.
+    segment: ClickConfig = field(default_factory=lambda: ClickConfig(table_sigma=3.0))
     grasp_threshold: float = 0.2  # gripper state above this (0 open, 1 closed) can hold an object
     attach_radius: float = 0.05  # m: an object whose centre is this close to the TCP moves with it
     visible_tol: float = 0.012  # m: a projected point is seen when the new depth is within this
