@@ -12,7 +12,7 @@ import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -80,20 +80,20 @@ def check_episode(ep: Mapping[str, np.ndarray], index: int) -> int:
 
 
 def build_frames(
-    episodes: Sequence[Mapping[str, np.ndarray]],
+    episodes: Iterable[Mapping[str, np.ndarray]],
     cfg: PolicyConfig,
     seed: int = 0,
-    progress=None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Frames:
-    """Run SGP on every frame of every episode (deterministic for a seed)."""
-    if not episodes:
-        raise PolicyInputError("no episodes to train on")
+    """Run SGP on every frame of every episode (deterministic for a seed).
+
+    `episodes` may be a lazy iterable, so a loader can decode one episode at a time; the
+    progress callback gets (episodes done, frames done).
+    """
     rng = np.random.default_rng(seed)
     pts, labs, hs, rots, acts, starts = [], [], [], [], [], [0]
-    lengths = [check_episode(ep, e) for e, ep in enumerate(episodes)]
-    total, done = sum(lengths), 0
     for e, ep in enumerate(episodes):
-        T = lengths[e]
+        T = check_episode(ep, e)
         acts.append(_episode_actions(ep, cfg.use_delta_yaw))
         labels = ep.get("labels")
         K = np.asarray(ep["K"])
@@ -111,10 +111,11 @@ def build_frames(
             labs.append(c.labels.astype(np.uint8))
             hs.append(c.h)
             rots.append(c.rotation)
-            done += 1
-            if progress is not None:
-                progress(done, total)
         starts.append(starts[-1] + T)
+        if progress is not None:
+            progress(e + 1, starts[-1])
+    if len(starts) == 1:
+        raise PolicyInputError("no episodes to train on")
     return Frames(
         np.stack(pts), np.stack(labs), np.stack(hs), np.stack(rots), np.concatenate(acts),
         np.asarray(starts, np.int64),

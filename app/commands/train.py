@@ -1,0 +1,117 @@
+"""`sgdapp train DATASET --out CKPT_DIR`: SGP point clouds + SGD training, headless progress."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from sgdapp.app.errors import CliError
+
+DEFAULT_STEPS = 3000
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from sgdapp.policy.presets import DEFAULT_PRESET, DEFAULT_SIZE, METHOD_PRESETS, SIZES
+
+    p = subparsers.add_parser(
+        "train",
+        help="train a policy from a dataset of demonstrations",
+        description="Build the task-focused point clouds (SGP) once, then train the diffusion policy (SGD).",
+    )
+    p.add_argument("dataset", help="dataset folder (from `sgdapp record`)")
+    p.add_argument("--out", required=True, help="checkpoint folder to write (and to resume from)")
+    p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(METHOD_PRESETS),
+                   help="method: sgd (the paper), dp3 (baseline), or an ablation (default %(default)s)")
+    p.add_argument("--size", default=DEFAULT_SIZE, choices=sorted(SIZES),
+                   help="network size: small (CPU default) or paper (default %(default)s)")
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int, help=f"optimiser steps (default {DEFAULT_STEPS})")
+    length.add_argument("--epochs", type=int, help="passes over the training samples instead of --steps")
+    p.add_argument("--batch", type=int, default=64, help="batch size (default %(default)s)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default: the trainer's)")
+    p.add_argument("--points", type=int, help="points per cloud (default: the size's)")
+    p.add_argument("--objects", type=int, help="number of masked objects (default: from the masks)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; 1 is faster on a busy machine)")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--include-incomplete", action="store_true", help="also train on incomplete episodes")
+    p.add_argument("--include-failed", action="store_true", help="also train on episodes marked failed")
+    p.set_defaults(func=run)
+
+
+def _fmt_time(s: float) -> str:
+    if s != s or s == float("inf"):
+        return "--:--"
+    m, sec = divmod(int(s), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from sgdapp.app.training import prepare_frames, usable_entries
+    from sgdapp.policy.config import ConfigError
+    from sgdapp.policy.data import make_samples
+    from sgdapp.policy.diffusion import count_parameters
+    from sgdapp.policy.errors import PolicyError
+    from sgdapp.policy.presets import make_config
+    from sgdapp.policy.train import Progress, TrainConfig, Trainer
+
+    for name in ("batch", "steps", "epochs", "points", "checkpoint_every", "threads"):
+        value = getattr(args, name)
+        if value is not None and value < (0 if name == "checkpoint_every" else 1):
+            raise CliError(f"--{name.replace('_', '-')} must be positive")
+    try:
+        cfg = make_config(args.preset, args.size)
+        if args.points:
+            cfg.sgp.n_points = args.points
+    except ConfigError as exc:
+        raise CliError(str(exc)) from exc
+    entries = usable_entries(args.dataset, args.include_incomplete, args.include_failed)
+    print(f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
+          f"size {args.size}")
+    frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
+    samples = make_samples(frames, cfg)
+    steps = args.steps or DEFAULT_STEPS
+    if args.epochs:
+        steps = args.epochs * -(-len(samples.obs_index) // args.batch)
+    train = TrainConfig(steps=steps, batch_size=args.batch, seed=args.seed, device=args.device,
+                        checkpoint_every=args.checkpoint_every, threads=args.threads)
+    if args.lr:
+        train.lr = args.lr
+    try:
+        trainer = Trainer(cfg, train, frames, samples, args.out)
+        if args.resume:
+            trainer.resume()
+            print(f"resuming at step {trainer.step}")
+    except PolicyError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"model: {count_parameters(trainer.model) / 1e6:.2f}M parameters on {trainer.device}; "
+          f"{len(samples.obs_index)} samples, {steps} steps of batch {args.batch} "
+          f"({steps / trainer.steps_per_epoch():.0f} epochs)")
+    tty = sys.stdout.isatty()
+    start = time.perf_counter()
+
+    def show(p: Progress) -> None:
+        width = 30
+        done = int(width * p.step / p.total)
+        line = (f"[{'#' * done}{'.' * (width - done)}] {p.step}/{p.total} loss {p.loss:.4f} "
+                f"{p.steps_per_s:.2f} steps/s ETA {_fmt_time(p.eta_s)}")
+        if tty:
+            print("\r" + line, end="" if p.step < p.total else "\n", flush=True)
+        else:
+            print(line, flush=True)
+
+    every = 10 if tty else max(1, steps // 50)
+    try:
+        trainer.run(callback=show, every=every)
+    except PolicyError as exc:
+        raise CliError(str(exc)) from exc
+    except KeyboardInterrupt:
+        trainer.save()
+        print(f"\ninterrupted at step {trainer.step}; saved to {args.out} (continue with --resume)")
+        return 130
+    print(f"done in {_fmt_time(time.perf_counter() - start)}; checkpoint in {args.out}")
+    return 0

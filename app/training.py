@@ -1,0 +1,126 @@
+"""Glue between the recorder and the policy trainer: dataset folder -> arrays -> Frames cache.
+
+policy/ only takes arrays; this module reads episodes through `sgdapp.recorder`, decides
+which ones are usable, and keeps the SGP point-cloud cache beside the dataset
+(`<dataset>/.sgp-cache/<key>.npz`, keyed by the SGP settings and the episode files' hashes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sgdapp.app.errors import CliError
+from sgdapp.policy.config import PolicyConfig
+from sgdapp.policy.data import Frames, build_frames, cache_key, load_frames, save_frames
+
+CACHE_DIR = ".sgp-cache"
+
+
+def usable_entries(dataset: str | Path, include_incomplete: bool = False, include_failed: bool = False) -> list:
+    """Index entries to train on; a CliError when the dataset cannot be opened or has none."""
+    from sgdapp.recorder.dataset import Dataset, DatasetError
+
+    try:
+        ds = Dataset.open(dataset)
+    except (DatasetError, OSError, ValueError) as exc:
+        raise CliError(f"cannot open dataset {dataset}: {exc}") from exc
+    entries = ds.episodes(include_incomplete=include_incomplete, include_failed=include_failed)
+    if not entries:
+        total = len(ds.episodes(include_incomplete=True, include_failed=True))
+        raise CliError(
+            f"dataset {dataset} has no usable episodes ({total} in all; incomplete and failed ones are "
+            "left out unless --include-incomplete / --include-failed)"
+        )
+    return entries
+
+
+def clean_actions(arrays: dict[str, Any], where: str) -> dict[str, Any]:
+    """Drop trailing frames without an action; fill rare gaps (dropped messages) with a hold."""
+    a = np.asarray(arrays["action"], np.float64)
+    missing = ~np.all(np.isfinite(a), axis=1)
+    if missing.all():
+        raise CliError(f"{where}: no frame has an action")
+    last = int(np.flatnonzero(~missing)[-1]) + 1
+    if last < len(a):
+        arrays = {k: (v[:last] if isinstance(v, np.ndarray) and k != "K" and len(v) == len(a) else v)
+                  for k, v in arrays.items()}
+        a, missing = a[:last], missing[:last]
+    if missing.any():
+        if missing.mean() > 0.1:
+            raise CliError(f"{where}: {int(missing.sum())} of {len(a)} frames have no action")
+        a = a.copy()
+        for i in np.flatnonzero(missing):
+            a[i] = [0.0, 0.0, 0.0, a[i - 1, 3] if i > 0 else 0.0]
+        arrays = arrays | {"action": a}
+    return arrays
+
+
+def load_episode(entry) -> dict[str, Any]:
+    """One episode's arrays (no colour) as the dict that policy.data expects."""
+    from sgdapp.recorder.reader import EpisodeReader
+
+    try:
+        with EpisodeReader(entry.path) as ep:
+            arr = ep.load_arrays(rgb=False)
+    except Exception as exc:  # the reader raises its own error types for broken files
+        raise CliError(f"cannot read episode {entry.id} ({entry.path}): {exc}") from exc
+    arrays = {f.name: getattr(arr, f.name) for f in dataclasses.fields(arr)}
+    return clean_actions(arrays, f"episode {entry.id}")
+
+
+def count_objects(arrays: dict[str, Any], robot_label: int) -> int:
+    labels = arrays.get("labels")
+    if labels is None:
+        return 0
+    values = np.unique(labels)
+    values = values[(values != robot_label) & (values > 0)]
+    return int(values.max()) if len(values) else 0
+
+
+def prepare_frames(
+    dataset: str | Path,
+    entries: list,
+    cfg: PolicyConfig,
+    seed: int,
+    log: Callable[[str], None] = print,
+    n_objects: int | None = None,
+) -> Frames:
+    """Frames for `entries`, from the on-disk cache or built (one episode in memory at a time).
+
+    Sets cfg.sgp.n_objects from the first episode's masks unless given.
+    """
+    first = load_episode(entries[0])
+    if n_objects is None:
+        n_objects = count_objects(first, cfg.sgp.robot_label)
+    cfg.sgp.n_objects = n_objects
+    cfg.validate()
+    if first.get("labels") is None:
+        log("warning: the episodes have no masks; every point is background (run `sgdapp mask` first)")
+    key = cache_key(cfg.sgp, cfg.use_delta_yaw, seed, [f"{e.id}:{e.sha256}" for e in entries])
+    path = Path(dataset) / CACHE_DIR / f"{key}.npz"
+    frames = load_frames(path)
+    if frames is not None and frames.n_episodes == len(entries):
+        log(f"point clouds: cached ({path})")
+        return frames
+
+    def episodes() -> Iterator[dict[str, Any]]:
+        yield first
+        for entry in entries[1:]:
+            yield load_episode(entry)
+
+    def progress(done: int, frames_done: int) -> None:
+        log(f"point clouds: episode {done}/{len(entries)} ({frames_done} frames)")
+
+    try:
+        frames = build_frames(episodes(), cfg, seed=seed, progress=progress)
+    except ValueError as exc:  # PolicyInputError and friends
+        raise CliError(str(exc)) from exc
+    try:
+        save_frames(frames, path)
+    except OSError as exc:
+        log(f"warning: could not write the point-cloud cache {path}: {exc}")
+    return frames

@@ -1,0 +1,78 @@
+"""`sgdapp train` end to end: stand-in demos recorded through the recorder, a short run, resume."""
+
+import json
+
+import numpy as np
+import pytest
+from sgdapp.app.cli import main
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "push"
+    rc = main(["record", "--robot", "sim", "--teleop", "expert", "--task", "push", "--episodes", "2",
+               "--out", str(out), "--seed", "0", "--until-success", "--headless", "--width", "160",
+               "--height", "120"])
+    assert rc == 0
+    return out
+
+
+def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path, capsys):
+    ckpt = tmp_path / "ckpt"
+    args = ["train", str(dataset), "--out", str(ckpt), "--steps", "4", "--batch", "8", "--points", "64",
+            "--device", "cpu", "--threads", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "2 episodes" in out and "4/4" in out and "steps/s" in out
+    assert (dataset / ".sgp-cache").is_dir()
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["sgp"]["n_objects"] == 2 and cfg["sgp"]["n_points"] == 64  # puck and target masks
+    from sgdapp.policy.inference import Policy
+    from sgdapp.recorder.dataset import Dataset
+    from sgdapp.recorder.reader import EpisodeReader
+
+    policy = Policy.from_checkpoint(ckpt, device="cpu")
+    with EpisodeReader(Dataset.open(dataset).episodes()[0].path) as ep:
+        a = ep.load_arrays()
+    obs = {"depth": a.depth[0], "labels": a.labels[0], "K": a.K, "T_base_camera": a.T_base_camera[0], "h": a.h[0]}
+    chunk = policy.act([obs])
+    assert chunk.shape == (3, 4) and np.all(np.isfinite(chunk))
+    # the second run reuses the cache and continues from step 4
+    assert main([*args[:5], "6", *args[6:], "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "cached" in out and "resuming at step 4" in out and "6/6" in out
+    assert json.loads((ckpt / "trainer.json").read_text())["step"] == 6
+
+
+def test_bad_arguments_and_datasets_are_user_errors(tmp_path, dataset, capsys):
+    assert main(["train", str(tmp_path / "missing"), "--out", str(tmp_path / "c")]) == 2
+    assert "cannot open dataset" in capsys.readouterr().err
+    assert main(["train", str(dataset), "--out", str(tmp_path / "c"), "--batch", "0"]) == 2
+    assert "--batch must be positive" in capsys.readouterr().err
+    assert main(["train", str(dataset), "--out", str(tmp_path / "c"), "--resume", "--steps", "2",
+                 "--points", "64", "--threads", "1"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_no_usable_episodes(tmp_path, capsys):
+    from sgdapp.recorder.dataset import Dataset
+
+    Dataset.create(tmp_path / "empty")
+    assert main(["train", str(tmp_path / "empty"), "--out", str(tmp_path / "c")]) == 2
+    assert "no usable episodes" in capsys.readouterr().err
+
+
+def test_clean_actions_drops_trailing_and_fills_gaps():
+    from sgdapp.app.errors import CliError
+    from sgdapp.app.training import clean_actions
+
+    a = np.zeros((20, 4))
+    a[:, 3] = 1.0
+    a[-2:] = np.nan
+    a[5] = np.nan
+    arrays = {"action": a, "h": np.zeros((20, 9)), "K": np.eye(3)}
+    out = clean_actions(arrays, "ep")
+    assert len(out["action"]) == 18 and len(out["h"]) == 18 and out["K"].shape == (3, 3)
+    assert out["action"][5].tolist() == [0, 0, 0, 1.0]
+    with pytest.raises(CliError, match="no frame has an action"):
+        clean_actions({"action": np.full((3, 4), np.nan)}, "ep")
