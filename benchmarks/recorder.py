@@ -18,6 +18,7 @@ import resource
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -46,6 +47,42 @@ def sim_pool(task: str, width: int, height: int, n: int, seed: int = 0):
             obs = env.reset(seed + len(pool))
             expert = make_expert(env)
     return env.camera_info, pool
+
+
+class ServoTicker:
+    """A stand-in for a 500 Hz servo loop in the same process: how late does each tick wake up?
+
+    The writer thread shares the GIL with such a loop; this measures what that costs it.
+    """
+
+    def __init__(self, hz: float) -> None:
+        self.period = 1.0 / hz
+        self.late: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        nxt = time.perf_counter() + self.period
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            if nxt > now:
+                time.sleep(nxt - now)
+            self.late.append(time.perf_counter() - nxt)
+            nxt += self.period
+            if time.perf_counter() > nxt + self.period:  # fell behind by more than a tick: resync
+                nxt = time.perf_counter() + self.period
+
+    def __enter__(self) -> ServoTicker:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def summary(self) -> str:
+        a = 1e3 * np.asarray(self.late)
+        return f"{np.percentile(a, 50):.2f} / {np.percentile(a, 99):.2f} / {a.max():.1f}"
 
 
 def record_realtime(path: Path, camera, pool, fps: float, seconds: float, config: WriterConfig) -> dict:
@@ -103,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunk-mb", type=float, default=WriterConfig.chunk_bytes / 2**20,
                     help="close a chunk when it grows past this (MiB)")
     ap.add_argument("--formats", default="jpeg,png", help="colour encodings to run, comma-separated")
+    ap.add_argument("--servo-hz", type=float, default=500.0,
+                    help="also tick a loop at this rate in-process and report its lateness (0: off)")
     ap.add_argument("--out", type=Path, default=None, help="keep the recorded files here")
     args = ap.parse_args(argv)
     tmp = Path(args.out or tempfile.mkdtemp(prefix="sgdapp-bench-"))
@@ -113,12 +152,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"stand-in rendered {len(pool)} frames at {args.width}x{args.height} "
           f"({1e3 * (time.perf_counter() - t0) / len(pool):.0f} ms/frame incl. physics)", file=sys.stderr)
     rows = []
+    servo = {}
+    if args.servo_hz:
+        with ServoTicker(args.servo_hz) as tick:
+            time.sleep(min(10.0, args.seconds / 2))
+        servo["idle (no recording)"] = tick.summary()
     for fmt in args.formats.split(","):
         path = tmp / f"realtime_{fmt}.mcap"
         path.unlink(missing_ok=True)
         cfg = WriterConfig(color_format=fmt, jpeg_quality=args.jpeg_quality,
                            chunk_bytes=int(args.chunk_mb * 2**20))
-        r = record_realtime(path, camera, pool, args.fps, args.seconds, cfg)
+        if args.servo_hz:
+            with ServoTicker(args.servo_hz) as tick:
+                r = record_realtime(path, camera, pool, args.fps, args.seconds, cfg)
+            servo[f"while recording, colour {fmt}"] = tick.summary()
+        else:
+            r = record_realtime(path, camera, pool, args.fps, args.seconds, cfg)
         rgb_rate, _ = decode_rate(path, rgb=True, repeats=1)
         depth_rate, _ = decode_rate(path, rgb=False, repeats=1)
         rows.append((f"{args.width}x{args.height} @{args.fps:g} Hz, {args.seconds:g} s, colour {fmt}, "
@@ -147,6 +196,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['mb_per_min']:.0f} | {dr:.0f} / {rr:.0f} |")
     print(f"| decode for training, 320x240 stand-in episode, {n_small} frames, median of 3 | | | | | | | "
           f"{d_rate:.0f} / {r_rate:.0f} |")
+    if servo:
+        print(f"\n| {args.servo_hz:g} Hz loop in the same process | tick lateness ms median / p99 / max |")
+        print("|---|---|")
+        for name, v in servo.items():
+            print(f"| {name} | {v} |")
     la = os.getloadavg()
     print(f"\nmachine: {os.cpu_count()} CPUs, load average {la[0]:.1f} / {la[1]:.1f} / {la[2]:.1f} "
           "(1/5/15 min) at the end; files in {tmp}".replace("{tmp}", str(tmp)))
