@@ -295,3 +295,25 @@ def test_update_entry_marks_in_the_index(ds3):
     ds = Dataset.open(ds3.root)
     assert [e.id for e in ds.episodes()] == [0, 1, 2] and ds.entries[1].note == "operator says fine"
     assert ds.validate() == []
+
+
+def test_a_cut_at_any_byte_reads_a_prefix(tmp_path):
+    """Wherever a crash cuts the file, the reader returns a prefix of the frames (never garbage)."""
+    full = write_episode(tmp_path / "full.mcap", n=30, config=WriterConfig(color_format="png", flush_interval_s=0.3))
+    raw = full.read_bytes()
+    with EpisodeReader(full) as ref:
+        want = [ref[i].depth for i in range(len(ref))]
+    cut = tmp_path / "cut.mcap"
+    counts = []
+    for k in np.linspace(8, len(raw) - 1, 40).astype(int):
+        cut.write_bytes(raw[:k])
+        with EpisodeReader(cut) as ep:
+            assert not ep.complete and ep.scan_problem
+            n = len(ep)
+            if n:
+                np.testing.assert_array_equal(ep[n - 1].depth, want[n - 1])
+        counts.append(n)
+    assert counts == sorted(counts) and counts[-1] >= 24  # monotone in the cut; the end keeps nearly all
+    cut.write_bytes(raw[:5])
+    with pytest.raises(EpisodeError, match="not an MCAP file"):
+        EpisodeReader(cut)
