@@ -12,6 +12,7 @@ protective stop as `ProtectiveStopError`, whose `recovery` lists the steps the a
 from __future__ import annotations
 
 import logging
+import random
 import socket
 import threading
 import time
@@ -89,7 +90,9 @@ class UR5eRobot:
         self.period = 1.0 / cfg.program.frequency
         self._regs = cfg.program.registers
         self._inputs = -1
-        self._seq = 0
+        # A random start, so output registers left by an earlier session can never echo our
+        # first sequence number and pass for a freshly started program.
+        self._seq = random.SystemRandom().randrange(1, 2**30)
         self._last_target: np.ndarray | None = None
         self._mode = Mode.IDLE
         self._wrote = False
@@ -170,8 +173,6 @@ class UR5eRobot:
                     "the controller did not start the control program within "
                     f"{cfg.program_start_timeout} s (remote control off, a pop-up, or the program "
                     "was refused; check the pendant's log)")
-            # Keep the sequence moving so the program sees a fresh, IDLE request once it runs.
-            self._write(Mode.IDLE, np.zeros(6) if self._last_target is None else self._last_target)
         self._mode = Mode.IDLE
 
     def reconnect(self) -> None:
@@ -302,9 +303,13 @@ class UR5eRobot:
         return st
 
     def _rearm(self) -> None:
-        """Leave a halt: write IDLE with a fresh sequence number and wait for READY."""
+        """Leave a halt: write IDLE with a fresh sequence number once and wait for READY.
+
+        Written once, not per cycle: with a slow link, a new number every cycle could stay
+        ahead of the echo forever.
+        """
         target = self._last_target if self._last_target is not None else np.zeros(6)
-        deadline = time.monotonic() + 1.0
+        deadline = time.monotonic() + max(1.0, 4 * self.config.sync_timeout)
         self._write(Mode.IDLE, target)
         while True:
             st = self.rtde.wait_for_update()
@@ -313,7 +318,6 @@ class UR5eRobot:
                 break
             if time.monotonic() > deadline:
                 raise ControlProgramError("control program did not re-arm after a halt")
-            self._write(Mode.IDLE, target)
         self._mode = Mode.IDLE
 
     def _refuse(self, message: str, error: type[RobotError] = RobotError) -> None:

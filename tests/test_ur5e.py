@@ -174,8 +174,8 @@ def test_protective_stop_surfaced_and_recovered(mock: MockURController) -> None:
         robot.recover_protective_stop(timeout=5.0)
         assert robot.dashboard.safety_mode() == "NORMAL"
         q_now = robot.state().q
-        for i in range(50):
-            robot.servo_joints(q_now + np.array([0.001 * i, 0, 0, 0, 0, 0]))
+        for i in range(70):
+            robot.servo_joints(q_now + np.array([0.001 * min(i, 49), 0, 0, 0, 0, 0]))
             robot.sync()
         assert mock.robot_state().q[0] == pytest.approx(q_now[0] + 0.049, abs=1e-4)
 
@@ -325,3 +325,17 @@ def test_emergency_stop_surfaced(mock: MockURController) -> None:
             robot.servo_joints(robot.state().q)
         mock.release_emergency_stop()
         assert mock.dashboard_reply("robotmode") == "Robotmode: IDLE"
+
+
+def test_connect_and_rearm_over_a_slow_link(mock: MockURController) -> None:
+    mock.faults.latency = 0.05  # 50 ms each way on state and inputs
+    with _robot(mock, use_gripper=False, program_start_timeout=3.0) as robot:
+        assert robot.program_state() == ProgramState.READY
+        robot.stop()
+        robot.sync()
+        q = robot.state().q
+        robot.servo_joints(q)  # re-arms across the latency
+        for _ in range(100):
+            robot.servo_joints(q)
+            robot.sync()
+        assert robot.program_state() == ProgramState.SERVOING
