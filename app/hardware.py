@@ -84,6 +84,8 @@ class RigSpec:
     calibration: Path | None = None
     ports: Any = None  # MockPorts-like object (tests, `sgdapp mock-ur` on other ports)
     region_scale: float = 1.0
+    watchdog: float | None = None  # UR control program watchdog, s (None: the driver's 0.1 s)
+    sync_timeout: float | None = None  # how long a stalled RTDE stream is tolerated (None: the driver's)
 
     @staticmethod
     def from_args(args: argparse.Namespace, **overrides: Any) -> RigSpec:
@@ -150,7 +152,15 @@ def _ur5e(spec: RigSpec) -> Robot:
         raise HardwareError(f"the UR5e driver is not available in this build: {exc}") from exc
     from sgdapp.drivers.interfaces import RobotError
 
-    cfg = UR5eConfig.for_ports(spec.ports, host=spec.host) if spec.ports is not None else UR5eConfig(host=spec.host)
+    extra: dict[str, Any] = {}
+    if spec.watchdog is not None:
+        from sgdapp.drivers.urscript import ProgramConfig
+
+        extra["program"] = ProgramConfig(watchdog=spec.watchdog)
+    if spec.sync_timeout is not None:
+        extra["sync_timeout"] = spec.sync_timeout
+    cfg = (UR5eConfig.for_ports(spec.ports, host=spec.host, **extra) if spec.ports is not None
+           else UR5eConfig(host=spec.host, **extra))
     try:
         return UR5eRobot(cfg)
     except (OSError, RobotError) as exc:
@@ -266,6 +276,7 @@ class RigSource:
         self._halt_seen = False
         self.cycles_after_halt = 0
         self.gripper = 0.0
+        self._sent_gripper: float | None = None
         self.last_state: RobotState | None = None
         self.warning = ""
         if rig.kind == "sim" and rig.env is not None and rig.env.seed is None:
@@ -299,17 +310,26 @@ class RigSource:
         self.steps = 0
         if self.rig.env is not None and self.rig.kind == "sim":
             reset_scene(self.rig.env, seed)
+            self._sent_gripper, self.gripper = None, 0.0  # the scene reset opened the gripper
         else:
             self.go_home()
-        self.streamer.reset(self.rig.robot.state().tcp)
+        self.pause()
         return self.observe()
+
+    def pause(self) -> None:
+        """About to stop streaming for a while (file I/O, inference, waiting for keys): tell a real
+        controller to hold still, so its 100 ms watchdog does not halt the arm. The next servo
+        command resumes streaming."""
+        hold = getattr(self.rig.robot, "hold", None)
+        if hold is not None:
+            hold()
+        self.streamer.reset(self.rig.robot.state().tcp)
 
     def go_home(self, max_s: float = 10.0) -> None:
         home = home_pose(self.rig)
         self.streamer.reset(self.rig.robot.state().tcp)
         self.streamer.set_target(home[:3, 3], tool_yaw(home))
-        self.rig.robot.set_gripper(0.0)
-        self.gripper = 0.0
+        self.set_gripper(0.0)
         for _ in range(int(max_s / self.rig.robot.period)):
             if not self._cycle():
                 return
@@ -325,17 +345,29 @@ class RigSource:
                 self.last_state = self.rig.robot.sync()
                 self.streamer.reset(self.last_state.tcp)
             return False
-        self.rig.robot.servo_tcp(self.streamer.step())
+        self.rig.robot.servo_tcp(self._stream_step())
         self.last_state = self.rig.robot.sync()
         if self.halted.is_set():
             self.cycles_after_halt += 1
         return True
 
+    def _stream_step(self) -> np.ndarray:
+        """One streamer cycle. Ruckig 0.19 fails on some exact boundary profiles (from rest, a
+        displacement of exactly 2 j t^3, e.g. 0.02 m with a = 1, j = 10, which two 1 cm jog
+        presses produce); moving the goal by a micrometre steps off that case."""
+        try:
+            return self.streamer.step()
+        except Exception as exc:
+            if type(exc).__name__ != "RuckigError":
+                raise
+            t = self.streamer.target
+            self.streamer.set_target(t[:3] + 1e-6, t[3])
+            return self.streamer.step()
+
     def step(self, action: Action) -> Observation:
         goal = actions_to_targets(self.streamer.target[:3], [action], self.streamer.config, self.streamer.target[3])[0]
         self.streamer.set_target(goal[:3], goal[3])
-        self.gripper = float(np.clip(action.gripper, 0.0, 1.0))
-        self.rig.robot.set_gripper(self.gripper)
+        self.set_gripper(action.gripper)  # a real gripper command is a socket round trip: only on change
         try:
             for _ in range(self.cycles_per_step):
                 if not self._cycle():
@@ -345,6 +377,13 @@ class RigSource:
             self.streamer.reset(self.rig.robot.state().tcp)
         self.steps += 1
         return self.observe()
+
+    def set_gripper(self, value: float) -> None:
+        """Gripper command outside a step (idle toggling), sent only when it changes."""
+        value = float(np.clip(value, 0.0, 1.0))
+        if value != self._sent_gripper:
+            self.gripper = self._sent_gripper = value
+            self.rig.robot.set_gripper(value)
 
     def idle(self, action: Action) -> Observation:
         """A step outside an episode (jogging, live view): not counted towards the time limit."""

@@ -26,9 +26,11 @@ def fast_keys(monkeypatch):
     monkeypatch.setattr(textual.pilot, "wait_for_idle", _short_idle)
 
 
-async def wait_for(pilot, cond, timeout: float = 30.0, what: str = "condition") -> None:
+async def wait_for(pilot, cond, timeout: float = 30.0, what: str = "condition", state=None) -> None:
+    """Poll `cond` while the app runs; on timeout say what was awaited and, if given, `state()`."""
     end = time.monotonic() + timeout
     while not cond():
         if time.monotonic() > end:
-            raise AssertionError(f"{what} not reached in {timeout} s")
+            extra = f"; state: {state()}" if state is not None else ""
+            raise AssertionError(f"{what} not reached in {timeout} s{extra}")
         await pilot.pause(0.05)

@@ -80,6 +80,26 @@ class HaltableRobot:
         self.close()
 
 
+class HoldDuringInference:
+    """Holds a real arm still while the policy thinks.
+
+    Inference on a CPU takes longer than the UR control program's 100 ms watchdog, and
+    `run_episode` asks for a chunk between two streamed steps, so without a hold the program
+    would halt the arm at every new chunk. Holding costs a brief pause per chunk instead.
+    """
+
+    def __init__(self, policy: ChunkPolicy, robot: Any) -> None:
+        self.policy, self.robot = policy, robot
+        self.n_obs_steps = policy.n_obs_steps
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, history: list[Observation]) -> list:
+        self.robot.hold()
+        return self.policy.act(history)
+
+
 def obs_frame(obs: Observation):
     """An Observation as the segmenters' Frame."""
     from sgdapp.policy.segment import Frame
@@ -295,10 +315,19 @@ class DeploySession:
         streamer = StreamerConfig(period=float(self.rig.robot.period), box=self.source.streamer.config.box)
         config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer)
         result: RolloutResult | None = None
+        policy = self.policy
+        if hasattr(self.rig.robot, "hold") and not opts.dry_run:
+            policy = HoldDuringInference(policy, self.rig.robot)
         try:
-            result = run_episode(self.robot, self.rig.camera, self.policy, labeler, config, success=success,
+            result = run_episode(self.robot, self.rig.camera, policy, labeler, config, success=success,
                                  on_step=on_step, should_stop=self.halted.is_set, dry_run=opts.dry_run)
         finally:
+            hold = getattr(self.rig.robot, "hold", None)
+            if hold is not None and not self.halted.is_set():
+                try:
+                    hold()  # the log is closed and hashed next: keep the watchdog out of it
+                except RobotError as exc:
+                    log.warning("could not hold the arm after the episode: %s", exc)
             if result is not None and self.halted.is_set() and (result.error is None or "HaltedError" in result.error):
                 result.error = "stopped by the operator"
             if writer is not None:

@@ -115,7 +115,10 @@ class _EpisodeSource:
 
     @property
     def done(self) -> bool:
-        return self.inner.done or self.stop.is_set()
+        done = self.inner.done or self.stop.is_set()
+        if done:
+            self.inner.pause()  # the writer closes and hashes the file next: hold the arm meanwhile
+        return done
 
     def reset(self, seed: int) -> Observation:
         return self.inner.reset(seed)
@@ -156,6 +159,8 @@ class RecordSession:
                               entries=sorted(self.ds.entries, key=lambda e: e.id))
         self._thread: threading.Thread | None = None
         self._dataset_lock = None
+        self._holding = False
+        self._recording = threading.Event()  # an episode is queued or running
         self.error: BaseException | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -192,15 +197,20 @@ class RecordSession:
 
     # -- commands (UI thread) -----------------------------------------------------------------
     def start_episode(self) -> None:
+        self._stop_episode.clear()
         self._commands.put(("start", None))
 
     def stop_episode(self) -> None:
         self._stop_episode.set()
 
     def toggle_episode(self) -> None:
-        if self.snapshot.mode == "recording":
+        """Enter: stop the running (or about to start) episode, else start one."""
+        if self._recording.is_set():
+            log.info("enter: stopping the episode")
             self.stop_episode()
         else:
+            log.info("enter: starting an episode")
+            self._recording.set()  # a second enter before the thread picks the start up stops it
             self.start_episode()
 
     def halt(self) -> None:
@@ -240,6 +250,8 @@ class RecordSession:
                 release()
 
     def _handle(self, cmd: str, arg: Any) -> None:
+        if not self.source.halted.is_set():
+            self.source.pause()
         if cmd == "start":
             self._record_one()
         elif cmd == "reset":
@@ -273,7 +285,14 @@ class RecordSession:
             obs = self.source.observe()
             mode = self.snapshot.mode
             self._publish(obs=obs, mode="error" if mode == "error" else "halted")
+        elif self.source.streamer.finished and not np.any(self.teleop.pending) and not self.teleop.sources:
+            if not self._holding:  # nothing to do: hold still and just watch
+                self.source.pause()
+                self._holding = True
+            self.source.set_gripper(self.teleop.gripper)
+            self._publish(obs=self.source.observe(), mode="idle")
         else:
+            self._holding = False
             obs = self.source.idle(self.teleop.act(None))  # jogging works between episodes too
             self._publish(obs=obs, mode="idle")
         rest = self.idle_period - (time.monotonic() - t0)
@@ -281,7 +300,14 @@ class RecordSession:
             self._closing.wait(rest)
 
     def _record_one(self) -> None:
-        self._stop_episode.clear()
+        self._recording.set()
+        try:
+            self._record_episode()
+        finally:
+            self._recording.clear()
+
+    def _record_episode(self) -> None:
+        self._holding = False
         self.source.clear_halt()
         self.teleop.clear()
         self.teleop.set_gripper(0.0)

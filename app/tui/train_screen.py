@@ -71,6 +71,7 @@ class TrainerJob:
 def dataset_trainer(dataset: Path, out: Path, preset: str = "sgd", size: str = "small", steps: int = 3000,
                     batch: int = 64, seed: int = 0, device: str = "auto", **config: Any) -> Any:
     """Build a Trainer from a dataset folder (complete, successful episodes with /labels)."""
+    import numpy as np
     from sgdapp.policy.data import build_frames, make_samples
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.train import TrainConfig, Trainer
@@ -88,6 +89,11 @@ def dataset_trainer(dataset: Path, out: Path, preset: str = "sgd", size: str = "
         episodes.append({"depth": a.depth, "labels": a.labels, "K": a.K, "T_base_camera": a.T_base_camera,
                          "h": a.h, "action": a.action, "delta_yaw": a.delta_yaw})
     cfg = make_config(preset, size, **config)
+    robot = cfg.sgp.robot_label
+    n_obj = max((int(np.max(np.where(e["labels"] == robot, 0, e["labels"]), initial=0))
+                 for e in episodes if e["labels"] is not None), default=0)
+    cfg.sgp.n_objects = max(1, n_obj)  # one label feature per masked object (click order)
+    cfg = cfg.validate()
     frames = build_frames(episodes, cfg, seed=seed)
     train = TrainConfig(steps=steps, batch_size=batch, seed=seed, device=device,
                         checkpoint_every=max(1, min(500, steps)))
