@@ -24,6 +24,15 @@ import numpy as np
 from sgdapp.drivers import rtde_protocol as rp
 from sgdapp.drivers import ur5e_dh, urscript
 from sgdapp.drivers.interfaces import Robot, RobotError, RobotState
+from sgdapp.drivers.mock_dashboard import (
+    IDLE,
+    POWER_OFF,
+    RUNNING,
+    SAFETY_NORMAL,
+    SAFETY_PROTECTIVE_STOP,
+    SAFETY_ROBOT_EMERGENCY_STOP,
+    dashboard_reply,
+)
 from sgdapp.drivers.mock_gripper import GripperEmulator
 from sgdapp.drivers.mock_net import TcpServer
 from sgdapp.drivers.mock_program import ProgramEmulator
@@ -31,13 +40,7 @@ from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
 
 log = logging.getLogger(__name__)
 
-# Robot modes, safety modes, runtime states (RTDE.md).
-POWER_OFF, IDLE, RUNNING = 3, 5, 7
-SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 6
 RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
-ROBOT_MODE_NAMES = {POWER_OFF: "POWER_OFF", IDLE: "IDLE", RUNNING: "RUNNING"}
-SAFETY_MODE_NAMES = {SAFETY_NORMAL: "NORMAL", SAFETY_PROTECTIVE_STOP: "PROTECTIVE_STOP",
-                     SAFETY_ROBOT_EMERGENCY_STOP: "ROBOT_EMERGENCY_STOP"}
 
 IK = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -546,84 +549,9 @@ class MockURController:
             f.close()
 
     def dashboard_reply(self, cmd: str) -> str:
-        """The one-line reply to one dashboard command (and its effect)."""
-        now = time.monotonic()
-        lower = cmd.lower()
+        """The one-line reply to one dashboard command (and its effect on the controller)."""
         with self._lock:
-            if lower == "power on":
-                if self.robot_mode == POWER_OFF:
-                    self._pending_mode = (now + self.config.power_on_delay, IDLE)
-                return "Powering on"
-            if lower == "power off":
-                self.robot_mode = POWER_OFF
-                self._pending_mode = None
-                self._stop_program("power off")
-                return "Powering off"
-            if lower == "brake release":
-                if self.robot_mode in (IDLE, POWER_OFF) or self._pending_mode:
-                    at = max(now, self._pending_mode[0] if self._pending_mode else now)
-                    self._pending_mode = (at + self.config.power_on_delay, RUNNING)
-                return "Brake releasing"
-            if lower == "play":
-                if (self.loaded_urp is None or self.robot_mode != RUNNING
-                        or self.safety_mode != SAFETY_NORMAL):
-                    return "Failed to execute: play"
-                return "Starting program"
-            if lower == "stop":
-                self._stop_program("dashboard stop")
-                return "Stopped"
-            if lower == "pause":
-                self._stop_program("dashboard pause")
-                return "Pausing program"
-            if lower == "robotmode":
-                return f"Robotmode: {ROBOT_MODE_NAMES.get(self.robot_mode, 'IDLE')}"
-            if lower == "safetymode":
-                return f"Safetymode: {SAFETY_MODE_NAMES.get(self.safety_mode, 'NORMAL')}"
-            if lower == "safetystatus":
-                return f"Safetystatus: {SAFETY_MODE_NAMES.get(self.safety_mode, 'NORMAL')}"
-            if lower == "unlock protective stop":
-                if self.safety_mode != SAFETY_PROTECTIVE_STOP:
-                    return "Protective stop releasing"
-                if now - self._protective_since < self.config.protective_unlock_delay:
-                    return ("Cannot unlock protective stop until 5s after occurrence. "
-                            "Always inspect cause of protective stop before unlocking")
-                self.safety_mode = SAFETY_NORMAL
-                return "Protective stop releasing"
-            if lower == "close safety popup":
-                return "closing safety popup"
-            if lower == "close popup":
-                return "closing popup"
-            if lower == "running":
-                return f"Program running: {'true' if self._program_playing else 'false'}"
-            if lower == "programstate":
-                name = self.program_name if self._program_playing else (self.loaded_urp or "<unnamed>")
-                return f"{'PLAYING' if self._program_playing else 'STOPPED'} {name}"
-            if lower == "polyscopeversion":
-                return self.config.polyscope
-            if lower == "get serial number":
-                return self.config.serial_number
-            if lower == "get robot model":
-                return "UR5"
-            if lower == "is in remote control":
-                return "true" if self.config.remote_control else "false"
-            if lower == "get loaded program":
-                return f"Loaded program: {self.loaded_urp}" if self.loaded_urp else "No program loaded"
-            if lower.startswith("load "):
-                self.loaded_urp = cmd[5:].strip()
-                return f"Loading program: {self.loaded_urp}"
-            if lower == "restart safety":
-                self.safety_mode = SAFETY_NORMAL
-                self.robot_mode = POWER_OFF
-                return "Restarting safety"
-            if lower.startswith("addtolog "):
-                return "Added log message"
-            if lower.startswith("popup "):
-                return "showing popup"
-            if lower.startswith("setuserrole "):
-                return "Setting user role: " + cmd[12:].strip()
-            if lower == "isprogramsaved":
-                return f"true {self.loaded_urp or '<unnamed>'}"
-            return f"could not understand: '{cmd}'"
+            return dashboard_reply(self, cmd)
 
 
 def _default(t: str) -> object:
