@@ -229,3 +229,26 @@ def test_ur_rtde_package_reads_our_mock() -> None:
         assert out["remote"] is True and out["running"] is False
     finally:
         m.close()
+
+
+def test_close_pauses_the_stream_and_types_are_exact(mock: MockURController) -> None:
+    seen: list[int] = []
+    handle = mock._handle_rtde
+
+    def spy(conn, pkt):  # record what the client sends, then handle it as usual
+        seen.append(pkt.ptype)
+        return handle(conn, pkt)
+
+    mock._handle_rtde = spy
+    c = _client(mock)
+    c.start()
+    assert c._output_recipe.types[:3] == ("DOUBLE", "VECTOR6D", "VECTOR6D")
+    c.close()
+    _eventually(lambda: rp.CONTROL_PACKAGE_PAUSE in seen)
+    assert seen[:2] == [rp.REQUEST_PROTOCOL_VERSION, rp.GET_URCONTROL_VERSION]
+    with socket.create_connection(("127.0.0.1", mock.ports.rtde), timeout=2) as s:
+        s.sendall(rp.pack_version_request() + rp.pack_setup_outputs(500.0, ["actual_q", "nope", "runtime_state", ""]))
+        parser, got = rp.PacketParser(), []
+        while len(got) < 2:
+            got += parser.feed(s.recv(4096))
+        assert rp.unpack_setup_reply(got[1].payload) == (0, ["VECTOR6D", "NOT_FOUND", "UINT32"])
