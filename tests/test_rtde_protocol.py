@@ -219,3 +219,17 @@ def test_client_stream_garbage_fails_cleanly(junk: bytes) -> None:
         assert client._sock is None
         srv.close()
         t.join(timeout=3)
+
+
+@pytest.mark.parametrize("bad", [
+    b"\x00\x01V",  # size smaller than the header
+    b"\x00\x05Z\x00\x00",  # unknown packet type
+    rp.pack_packet(rp.REQUEST_PROTOCOL_VERSION, b"\x00\x02\x00"),  # wrong payload length
+    rp.pack_packet(rp.CONTROL_PACKAGE_SETUP_OUTPUTS, b"\x7f\xf8\x00\x00\x00\x00\x00\x00q"),  # NaN rate
+    rp.pack_packet(rp.DATA_PACKAGE, b"\x07" + b"\x00" * 8),  # data for a recipe never set up
+])
+def test_mock_closes_the_connection_on_malformed_packets(mock: MockURController, bad: bytes) -> None:
+    with socket.create_connection(("127.0.0.1", mock.ports.rtde), timeout=2) as s:
+        s.sendall(bad)
+        assert s.recv(4096) == b""  # closed by the server, no reply
+    _session_ok(mock.ports.rtde)
