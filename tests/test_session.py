@@ -146,7 +146,7 @@ async def deploy_one(spec: RigSpec, ckpt, log, mask: str, click=None):
     return result
 
 
-async def test_whole_session_in_the_stand_in(tmp_path):
+async def test_whole_session_in_the_stand_in(tmp_path, capsys):
     spec = RigSpec(task="pick-place", width=W, height=H, realtime=True)
     root = tmp_path / "demos"
     await record_two(spec, root)
@@ -158,6 +158,30 @@ async def test_whole_session_in_the_stand_in(tmp_path):
     ckpt = await train_tiny(root, tmp_path / "ckpt")
     await deploy_one(RigSpec(task="pick-place", width=W, height=H, realtime=False), ckpt, tmp_path / "deploy",
                      mask="oracle")
+    headless_deploy_and_wrong_model(ckpt, tmp_path)
+    out = capsys.readouterr()
+    assert "1/1 successful" in out.out or "0/1 successful" in out.out
+    assert f"cannot load checkpoint {tmp_path / 'wrong'}" in out.err
+
+
+def headless_deploy_and_wrong_model(ckpt, tmp_path) -> None:
+    """`sgdapp deploy --headless` with the trained checkpoint, then with one of another architecture."""
+    import re
+
+    from sgdapp.app.cli import main as cli
+
+    base = ["deploy", "--headless", "--mask", "oracle", "--max-steps", "3", "--width", str(W), "--height", str(H)]
+    assert cli([*base, "--ckpt", str(ckpt), "--log", str(tmp_path / "cli-log")]) == 0
+    entries = Dataset.open(tmp_path / "cli-log").entries
+    assert len(entries) == 1 and entries[0].frames == 3 and entries[0].note == ""
+    wrong = tmp_path / "wrong"
+    shutil.copytree(ckpt, wrong)
+    text = (wrong / "config.json").read_text()
+    changed = re.sub(r'"down_dims": \[\s*128,', lambda m: m.group(0).replace("128", "512"), text)
+    assert changed != text and len(changed) == len(text)  # same size: the manifest still matches
+    (wrong / "config.json").write_text(changed)
+    assert cli([*base, "--ckpt", str(wrong), "--log", str(tmp_path / "wrong-log")]) == 2
+    assert not (tmp_path / "wrong-log").exists()  # refused before anything was opened or logged
 
 
 @pytest.fixture

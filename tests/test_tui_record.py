@@ -205,3 +205,17 @@ async def test_camera_that_stops_sending_keeps_the_episode(session, tmp_path):
         await wait_for(pilot, lambda: "sent no frame" in str(app.screen.query_one("#state").render()))
     e = Dataset.open(tmp_path / "ds").entries[0]
     assert e.complete is False and e.frames >= 4
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--teleop", "keyboard"], "needs a terminal"),
+    (["--robot", "ur5e", "--headless"], "headless recording drives the stand-in's scripted expert"),
+    (["--robot", "ur5e", "--teleop", "expert"], "--teleop expert exists only in the stand-in"),
+    (["--teleop", "keyboard", "--max-steps", "0"], "--max-steps must be at least 1"),
+])
+def test_record_command_interactive_path_errors(tmp_path, capsys, args, message):
+    from sgdapp.app.cli import main as cli
+
+    assert cli(["record", "--task", "push", "--out", str(tmp_path / "d"), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

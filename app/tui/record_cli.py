@@ -33,11 +33,13 @@ def run(args: argparse.Namespace) -> int:
     if args.headless:
         raise CliError("headless recording drives the stand-in's scripted expert: use --robot sim --teleop expert, "
                        "or drop --headless for the interactive recorder")
+    if args.teleop == "expert" and args.robot != "sim":
+        raise CliError("--teleop expert exists only in the stand-in (--robot sim)")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise CliError("--max-steps must be at least 1")
     if not has_terminal():
         raise CliError("the interactive recorder needs a terminal (stdin/stdout are not a TTY); "
                        "for scripts pass --headless (with --teleop expert)")
-    if args.teleop == "expert" and args.robot != "sim":
-        raise CliError("--teleop expert exists only in the stand-in (--robot sim)")
     from sgdapp.app.hardware import RigSpec, build_rig_or_exit
     from sgdapp.app.teleop import PySpaceMouseSource, SpaceMouseTeleop, TeleopOperator
     from sgdapp.app.tui.app import SgdApp

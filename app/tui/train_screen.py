@@ -69,34 +69,20 @@ class TrainerJob:
 
 
 def dataset_trainer(dataset: Path, out: Path, preset: str = "sgd", size: str = "small", steps: int = 3000,
-                    batch: int = 64, seed: int = 0, device: str = "auto", **config: Any) -> Any:
-    """Build a Trainer from a dataset folder (complete, successful episodes with /labels)."""
-    import numpy as np
-    from sgdapp.policy.data import build_frames, make_samples
+                    batch: int = 64, seed: int = 0, device: str = "auto", log: Callable[[str], None] | None = None,
+                    checkpoint_every: int = 500) -> Any:
+    """A Trainer for a dataset folder, through the same glue as `sgdapp train` (app.training):
+    usable episodes, SGP cache beside the dataset, object count from the masks."""
+    from sgdapp.app.training import prepare_frames, usable_entries
+    from sgdapp.policy.data import make_samples
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.train import TrainConfig, Trainer
-    from sgdapp.recorder.dataset import Dataset
-    from sgdapp.recorder.reader import EpisodeReader
 
-    ds = Dataset.open(dataset)
-    entries = ds.episodes()
-    if not entries:
-        raise ValueError(f"{dataset}: no complete, successful episodes to train on")
-    episodes = []
-    for e in entries:
-        with EpisodeReader(e.path) as ep:
-            a = ep.load_arrays(labels=True)
-        episodes.append({"depth": a.depth, "labels": a.labels, "K": a.K, "T_base_camera": a.T_base_camera,
-                         "h": a.h, "action": a.action, "delta_yaw": a.delta_yaw})
-    cfg = make_config(preset, size, **config)
-    robot = cfg.sgp.robot_label
-    n_obj = max((int(np.max(np.where(e["labels"] == robot, 0, e["labels"]), initial=0))
-                 for e in episodes if e["labels"] is not None), default=0)
-    cfg.sgp.n_objects = max(1, n_obj)  # one label feature per masked object (click order)
-    cfg = cfg.validate()
-    frames = build_frames(episodes, cfg, seed=seed)
+    entries = usable_entries(dataset)
+    cfg = make_config(preset, size)
+    frames = prepare_frames(dataset, entries, cfg, seed, log=log or (lambda s: None))
     train = TrainConfig(steps=steps, batch_size=batch, seed=seed, device=device,
-                        checkpoint_every=max(1, min(500, steps)))
+                        checkpoint_every=max(1, min(checkpoint_every, steps)))
     return Trainer(cfg, train, frames, make_samples(frames, cfg), out)
 
 
