@@ -143,3 +143,48 @@ def test_headless_click_needs_points(tmp_path, capsys):
     (tmp_path / "ck").mkdir()
     assert cli(["deploy", "--ckpt", str(tmp_path / "ck"), "--headless"]) == 2
     assert "needs --points" in capsys.readouterr().err
+
+
+async def test_protective_stop_shows_recovery_steps_and_r_recovers(tmp_path):
+    """Real-arm path: UR5e driver against an in-process mock controller backed by the stand-in."""
+    pytest.importorskip("sgdapp.drivers.ur5e")
+    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+    from sgdapp.sim.env import SimConfig, SimEnv
+
+    env = SimEnv("pick-place", SimConfig(render=False))
+    env.reset(0)
+    mock = MockURController(env.robot, MockConfig(ports=MockPorts.ephemeral(), powered=True,
+                                                  protective_unlock_delay=0.2), ik=env.kinematics.ik).start()
+    rig = build_rig(RigSpec(robot="ur5e", camera="sim", ports=mock.ports, width=64, height=48, watchdog=1.0,
+                            sync_timeout=3.0))
+    opts = DeployOptions(task="pick-place", checkpoint="fake", mask="click", max_steps=400, seed=0,
+                         log_dir=tmp_path / "log")
+    session = DeploySession(rig, PushX(), opts)
+    app = SgdApp(lambda: DeployScreen(session))
+    try:
+        async with app.run_test(size=SIZE) as pilot:
+            screen = app.screen
+            await wait_for(pilot, lambda: session.snapshot.mode == "mask", what="first frame")
+            assert "robot" in session.snapshot.robot_status and "safety" in session.snapshot.robot_status
+            screen.labels = np.ones((48, 64), np.int32)  # a mask as if clicked; the clicks are tested above
+            await pilot.press("enter")
+            await wait_for(pilot, lambda: session.snapshot.mode == "running" and session.snapshot.step > 3)
+            mock.trigger_protective_stop()
+            await wait_for(pilot, lambda: session.snapshot.mode == "error", what="protective stop seen",
+                           state=lambda: session.snapshot.message)
+            snap = session.snapshot
+            assert "ProtectiveStop" in snap.message and len(snap.recovery) == 4
+            await wait_for(pilot, lambda: "To recover" in str(screen.query_one("#state").render()))
+            await pilot.pause(0.3)  # the controller refuses an unlock in the first moments (5 s on a real arm)
+            await pilot.press("r")
+            await wait_for(pilot, lambda: session.snapshot.mode == "done", timeout=30, what="recovered",
+                           state=lambda: session.snapshot.message)
+            assert "NORMAL" in session.snapshot.robot_status
+            await pilot.press("n")
+            await wait_for(pilot, lambda: session.snapshot.mode == "mask", what="next scene after recovery")
+    finally:
+        session.close()
+        rig.close()
+        mock.close()
+    e = Dataset.open(tmp_path / "log").entries
+    assert len(e) == 1 and "ProtectiveStop" in e[0].note and e[0].success is False

@@ -219,3 +219,29 @@ def test_record_command_interactive_path_errors(tmp_path, capsys, args, message)
     assert cli(["record", "--task", "push", "--out", str(tmp_path / "d"), *args]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_expert_teleop_records_through_the_streamer(tmp_path):
+    """`--teleop expert` in the record screen: the stand-in's expert drives the same loop."""
+    from sgdapp.sim.experts import make_expert
+
+    rig = build_rig(RigSpec(task="push", width=32, height=24, realtime=False))
+    session = RecordSession(rig, tmp_path / "ds", "push", operator=make_expert(rig.env), teleop="expert",
+                            idle_hz=50.0)
+    session.start()
+    try:
+        end = time.monotonic() + 60
+        while session.snapshot.mode != "idle" and time.monotonic() < end:
+            time.sleep(0.05)
+        session.start_episode()
+        while not session.ds.entries and time.monotonic() < end:
+            time.sleep(0.1)
+    finally:
+        session.close()
+        rig.close()
+    e = Dataset.open(tmp_path / "ds").entries[0]
+    with EpisodeReader(e.path) as ep:
+        assert ep.metadata["teleop"] == "expert"
+        tcp = ep.load_arrays(labels=False).tcp
+    assert np.linalg.norm(tcp[-1, :3, 3] - tcp[0, :3, 3]) > 0.05  # the expert moved the arm
+    print("expert via streamer:", e.frames, "frames, success", e.success)
