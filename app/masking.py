@@ -124,9 +124,10 @@ def sim_object_names(task: str, count: int) -> list[str] | None:
 
 
 class EpisodeFrames:
-    """One episode's frames for masking, loaded once (depth and colour for every step).
+    """One episode's frames for masking, decoded one at a time (a long real-robot episode does not fit
+    in memory as arrays).
 
-    `renderer` holds the stand-in renderer's labels (255 = robot) when they can be had: as
+    `renderer_labels(i)` gives the stand-in renderer's labels (255 = robot) when they can be had: as
     recorded, if the `/labels` channel was never rewritten, or else by replaying the recorded
     actions in the stand-in from the episode's seed (checked against the recorded depth).
     """
@@ -134,40 +135,66 @@ class EpisodeFrames:
     def __init__(self, path: Path, want_renderer: bool = False) -> None:
         self.path = Path(path)
         try:
-            with EpisodeReader(self.path) as ep:
-                self.meta: dict[str, Any] = dict(ep.metadata)
-                self.arrays: EpisodeArrays = ep.load_arrays(rgb=True, labels=True)
+            self._reader = EpisodeReader(self.path)
         except EpisodeError as exc:
             raise MaskingError(str(exc)) from exc
-        self.renderer: np.ndarray | None = None
+        self.meta: dict[str, Any] = dict(self._reader.metadata)
+        if len(self._reader) == 0:
+            self.close()
+            raise MaskingError(f"{self.path}: the episode has no complete frames")
+        first = self._step(0)
+        self.shape: tuple[int, int] = (int(first.rgb.shape[0]), int(first.rgb.shape[1]))
+        self._replayed: np.ndarray | None = None
         self.renderer_source: str | None = None
         if want_renderer:
-            self.renderer, self.renderer_source = self._renderer_labels()
+            self.renderer_source = self._find_renderer(first.labels)
 
     def __len__(self) -> int:
-        return len(self.arrays)
+        return len(self._reader)
 
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.arrays.depth.shape[1], self.arrays.depth.shape[2]
+    def _step(self, i: int):
+        try:
+            return self._reader[i]
+        except EpisodeError as exc:
+            raise MaskingError(str(exc)) from exc
 
     def frame(self, i: int) -> Frame:
-        a = self.arrays
-        return Frame(rgb=a.rgb[i], depth=a.depth[i], K=a.K, T_base_camera=a.T_base_camera[i], tcp=a.tcp[i],
-                     gripper=float(a.gripper[i]), labels=None if self.renderer is None else self.renderer[i])
+        s = self._step(i)
+        if s.rgb is None or s.depth is None:
+            raise MaskingError(f"{self.path}: frame {i} has no colour or depth image")
+        return Frame(rgb=s.rgb, depth=s.depth, K=s.K, T_base_camera=s.T_base_camera, tcp=s.tcp,
+                     gripper=float(s.gripper), labels=self._renderer_of(i, s.labels))
 
-    def _renderer_labels(self) -> tuple[np.ndarray, str]:
+    def renderer_labels(self, i: int) -> np.ndarray | None:
+        """The renderer's labels of frame i, or None when this episode has none."""
+        return self._renderer_of(i, self._step(i).labels if self.renderer_source == "recorded" else None)
+
+    def _renderer_of(self, i: int, recorded: np.ndarray | None) -> np.ndarray | None:
+        if self.renderer_source == "recorded":
+            return recorded
+        if self.renderer_source == "replayed" and self._replayed is not None:
+            return self._replayed[i].astype(np.int32)
+        return None
+
+    def _find_renderer(self, first_labels: np.ndarray | None) -> str:
         if self.meta.get("robot") != "sim":
             raise MaskingError(f"{self.path.name}: the oracle needs the stand-in's renderer labels; this episode "
                                f"was recorded on robot {self.meta.get('robot')!r}")
-        lab = self.arrays.labels
-        if "labels" not in self.meta and lab is not None and np.any(lab == ROBOT_LABEL):
-            return lab, "recorded"
-        return resimulate_labels(self.path, self.meta, self.arrays), "replayed"
+        if "labels" not in self.meta and first_labels is not None and np.any(first_labels == ROBOT_LABEL):
+            return "recorded"
+        try:
+            arrays = self._reader.load_arrays(rgb=False, labels=False)
+        except EpisodeError as exc:
+            raise MaskingError(str(exc)) from exc
+        self._replayed = resimulate_labels(self.path, self.meta, arrays)
+        return "replayed"
+
+    def close(self) -> None:
+        self._reader.close()
 
 
 def resimulate_labels(path: Path, meta: dict[str, Any], arrays: EpisodeArrays, depth_tol: float = 0.002) -> np.ndarray:
-    """Replay an episode's recorded actions in the stand-in and render the renderer's labels.
+    """Replay an episode's recorded actions in the stand-in and render the renderer's labels (uint8).
 
     Needed once `/labels` holds a mask rather than the renderer's output. The stand-in is
     deterministic for a seed; the replay is checked frame by frame against the recorded depth,
@@ -190,7 +217,7 @@ def resimulate_labels(path: Path, meta: dict[str, Any], arrays: EpisodeArrays, d
         if not np.allclose(env.camera_info.T_base_camera, arrays.T_base_camera[0], atol=1e-6):
             raise MaskingError(f"{path.name}: the recorded camera pose is not the stand-in's nominal one; "
                                "cannot replay for the oracle")
-        out = np.zeros(arrays.depth.shape, np.int32)
+        out = np.zeros(arrays.depth.shape, np.uint8)  # renderer labels are 0..255
         obs = env.reset(seed)
         for i in range(len(arrays)):
             if i:
@@ -298,6 +325,8 @@ class MaskSession:
     def frames(self, entry: EpisodeEntry) -> EpisodeFrames:
         """The episode's frames (cached for the episode being worked on only: they are large)."""
         if entry.id not in self._cache:
+            for old in self._cache.values():
+                old.close()
             self._cache.clear()
             self._cache[entry.id] = EpisodeFrames(entry.path, want_renderer=self.needs_renderer)
         return self._cache[entry.id]
@@ -346,10 +375,15 @@ class MaskSession:
         return Proposal(entry, frame, points, labels, matches)
 
     def track(self, entry: EpisodeEntry, first: np.ndarray, progress: ProgressFn | None = None) -> np.ndarray:
-        """(T, H, W) int32 labels: `first` on frame 0, the tracker's output after it."""
+        """(T, H, W) uint16 labels: `first` on frame 0, the tracker's output after it.
+
+        Raise from `progress` to abandon the episode: nothing is written until `write`.
+        """
         frames = self.frames(entry)
         tracker = self.tracker
-        out = np.zeros((len(frames), *frames.shape), np.int32)
+        if first.shape != frames.shape or first.min(initial=0) < 0 or first.max(initial=0) > 65535:
+            raise MaskingError(f"episode {entry.id}: the first mask must be a {frames.shape} label image in 0..65535")
+        out = np.zeros((len(frames), *frames.shape), np.uint16)
         out[0] = first
         try:
             tracker.start(frames.frame(0), first)
@@ -360,6 +394,12 @@ class MaskSession:
         except SegmentError as exc:
             raise MaskingError(f"episode {entry.id}: {exc}") from exc
         return out
+
+    def close(self) -> None:
+        """Close the episode file held open for reading."""
+        for old in self._cache.values():
+            old.close()
+        self._cache.clear()
 
     def write(self, entry: EpisodeEntry, labels: np.ndarray) -> EpisodeEntry:
         """Replace the episode's `/labels` channel through the recorder (atomic; index sha updated)."""
@@ -377,11 +417,12 @@ class MaskSession:
         t0 = time.perf_counter()
         labels = self.track(entry, first, progress)
         result = EpisodeMaskResult(entry, len(labels), int(first.max(initial=0)), 0.0, matches)
-        renderer = self.frames(entry).renderer if self.compare_oracle else None
-        if renderer is not None:
+        frames = self.frames(entry)
+        if self.compare_oracle and frames.renderer_source is not None:
             objs = sorted(int(v) for v in np.unique(first) if v > 0)
-            truth = [apply_mapping(renderer[i], self._oracle_map or {k: k for k in objs}) for i in range(len(labels))]
-            per = [label_ious(labels[i], truth[i], objs) for i in range(len(labels))]
+            mapping = self._oracle_map or {k: k for k in objs}
+            per = [label_ious(labels[i], apply_mapping(frames.renderer_labels(i), mapping), objs)
+                   for i in range(len(labels))]
             result.iou_first, result.iou_last = per[0], per[-1]
             result.iou_mean = {k: float(np.mean([p[k] for p in per])) for k in objs}
         self.write(entry, labels)
@@ -394,24 +435,27 @@ def mask_dataset(path: str | Path, options: MaskOptions, points: Sequence[ClickP
                  log: Callable[[str], None] = print, progress: ProgressFn | None = None) -> list[EpisodeMaskResult]:
     """Headless masking: clicks on the first episode, matching and tracking for all of them."""
     session = MaskSession.open(path, options, episodes, compare_oracle)
-    ref = session.episodes[0]
-    frame = session.frame(ref)
-    if not points and options.segmenter != "oracle":
-        raise MaskingError(f"the {options.segmenter} segmenter needs clicks: --points x,y[,object] ...")
-    first = session.segment(frame, points)
-    if not np.any(first > 0):
-        raise MaskingError(f"episode {ref.id}: the clicks selected nothing; check --points against the first frame")
-    session.set_reference(frame, first, points)
-    results = [session.mask_episode(ref, first, progress=progress)]
-    log(describe_result(results[-1]))
-    for entry in session.episodes[1:]:
-        prop = session.propose(entry)
-        for m in prop.matches:
-            if not m.ok:
-                log(f"warning: episode {entry.id}: object {m.obj}: {m.reason} (score {m.score:.2f}); "
-                    "correct it in the mask screen")
-        results.append(session.mask_episode(entry, prop.labels, prop.matches, progress))
+    try:
+        ref = session.episodes[0]
+        frame = session.frame(ref)
+        if not points and options.segmenter != "oracle":
+            raise MaskingError(f"the {options.segmenter} segmenter needs clicks: --points x,y[,object] ...")
+        first = session.segment(frame, points)
+        if not np.any(first > 0):
+            raise MaskingError(f"episode {ref.id}: the clicks selected nothing; check --points against the first frame")
+        session.set_reference(frame, first, points)
+        results = [session.mask_episode(ref, first, progress=progress)]
         log(describe_result(results[-1]))
+        for entry in session.episodes[1:]:
+            prop = session.propose(entry)
+            for m in prop.matches:
+                if not m.ok:
+                    log(f"warning: episode {entry.id}: object {m.obj}: {m.reason} (score {m.score:.2f}); "
+                        "correct it in the mask screen")
+            results.append(session.mask_episode(entry, prop.labels, prop.matches, progress))
+            log(describe_result(results[-1]))
+    finally:
+        session.close()
     return results
 
 

@@ -59,7 +59,7 @@ def test_headless_click_masks_every_episode(ds, capsys):
         # Scored against the renderer's labels, replayed from the episode's seed and actions.
         truth = EpisodeFrames(e.path, want_renderer=True)
         assert truth.renderer_source == "replayed"
-        ious = [label_ious(arr.labels[i], truth.renderer[i], [1, 2]) for i in range(len(arr))]
+        ious = [label_ious(arr.labels[i], truth.renderer_labels(i), [1, 2]) for i in range(len(arr))]
         assert min(ious[0].values()) >= 0.8
         assert np.mean([min(v.values()) for v in ious]) >= 0.7
 
@@ -70,7 +70,7 @@ def test_oracle_writes_the_renderer_labels(ds, capsys):
         truth = EpisodeFrames(e.path, want_renderer=True)
         with EpisodeReader(e.path) as ep:
             labels = ep.load_arrays().labels
-        ren = truth.renderer.copy()
+        ren = np.stack([truth.renderer_labels(i) for i in range(len(truth))])
         ren[ren == 255] = 0
         assert np.array_equal(labels, ren)
 
