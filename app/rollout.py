@@ -19,7 +19,8 @@ from typing import Protocol
 
 import numpy as np
 from sgdapp.drivers.interfaces import Action, Camera, Observation, Robot, RobotError
-from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, stream_chunk
+from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, stream_chunk
+from sgdapp.sim.env import TABLE_WORKSPACE
 
 
 class ChunkPolicy(Protocol):
@@ -81,7 +82,7 @@ class OracleLabeler:
 
 
 # The stand-in's workspace; on a real cell it comes from the deploy configuration.
-SIM_WORKSPACE = WorkspaceBox(lo=(0.22, -0.42, 0.012), hi=(0.75, 0.42, 0.45))
+SIM_WORKSPACE = TABLE_WORKSPACE
 
 
 @dataclass(frozen=True)

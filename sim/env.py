@@ -9,30 +9,20 @@ deployment path with Ruckig smoothing drives `env.robot` directly instead.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
 from sgdapp.drivers.interfaces import Action, CameraInfo, Observation, RobotState
 from sgdapp.drivers.kinematics import UR5eKinematics, tool_down_pose, tool_yaw
+from sgdapp.drivers.motion import WorkspaceBox
 from sgdapp.sim.camera import CameraConfig
 from sgdapp.sim.robot import HOME_Q, SimCamera, SimRobot
 from sgdapp.sim.scene import geom_labels, new_spec
 from sgdapp.sim.tasks import Task, make_task
 
-
-@dataclass(frozen=True)
-class Workspace:
-    """The box the TCP may be commanded into (base frame, metres)."""
-
-    low: tuple[float, float, float] = (0.22, -0.42, 0.012)
-    high: tuple[float, float, float] = (0.75, 0.42, 0.45)
-
-    def clamp(self, p: np.ndarray) -> np.ndarray:
-        return np.clip(p, self.low, self.high)
-
-    def contains(self, p: np.ndarray) -> bool:
-        return bool(np.all(p >= np.array(self.low)) and np.all(p <= np.array(self.high)))
+# The box the stand-in's TCP may be commanded into (base frame, metres): the table's reachable part.
+TABLE_WORKSPACE = WorkspaceBox(lo=(0.22, -0.42, 0.012), hi=(0.75, 0.42, 0.45))
 
 
 @dataclass(frozen=True)
@@ -48,7 +38,7 @@ class SimConfig:
     realtime: bool = False
     max_delta: float = 0.05  # metres per step; larger deltas are scaled down
     max_delta_yaw: float = 0.3  # rad per step
-    workspace: Workspace = field(default_factory=Workspace)
+    workspace: WorkspaceBox = TABLE_WORKSPACE
     menagerie: str | None = None  # local MuJoCo Menagerie for mesh visuals (else $SGDAPP_MENAGERIE)
 
     def __post_init__(self) -> None:

@@ -6,26 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from sgdapp.app.arg_types import camera_offset, region_scale
 from sgdapp.app.errors import CliError
-
-
-def _offset(text: str) -> tuple[float, ...]:
-    from sgdapp.sim.camera import parse_offset
-
-    try:
-        return parse_offset(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,8 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", required=True, type=Path, help="checkpoint folder written by sgdapp train")
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--region-scale", type=_positive, default=1.0, help="object start region area scale k")
-    p.add_argument("--camera-offset", type=_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
+    p.add_argument("--region-scale", type=region_scale, default=1.0, help="object start region area scale k")
+    p.add_argument("--camera-offset", type=camera_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
                    help="metres and degrees; rotations turn about the camera's look-at point")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (selects a disjoint set of scenes)")
     p.add_argument("--masks", choices=["oracle", "click"], default="oracle",

@@ -7,26 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from sgdapp.app.arg_types import camera_offset, region_scale
 from sgdapp.app.errors import CliError
-
-
-def _offset(text: str) -> tuple[float, ...]:
-    from sgdapp.sim.camera import parse_offset
-
-    try:
-        return parse_offset(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _scale(text: str) -> float:
-    try:
-        k = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"region scale must be a number, got {text!r}") from None
-    if not k > 0:
-        raise argparse.ArgumentTypeError(f"region scale must be > 0, got {text}")
-    return k
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = ssub.add_parser("check", help="run the scripted expert and report success and timings")
     c.add_argument("--task", required=True)
     c.add_argument("--episodes", type=int, default=10)
-    c.add_argument("--region-scale", type=_scale, default=1.0)
+    c.add_argument("--region-scale", type=region_scale, default=1.0)
     c.add_argument("--seed", type=int, default=0, help="first seed; episode i uses seed + i")
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=cmd_check)
@@ -44,8 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = ssub.add_parser("render", help="write colour, depth and labels side by side to a PNG")
     r.add_argument("--task", required=True)
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--region-scale", type=_scale, default=1.0)
-    r.add_argument("--camera-offset", type=_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
+    r.add_argument("--region-scale", type=region_scale, default=1.0)
+    r.add_argument("--camera-offset", type=camera_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
                    help="metres and degrees; rotations turn about the camera's look-at point")
     r.add_argument("--width", type=int, default=320)
     r.add_argument("--height", type=int, default=240)
