@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from rich.color import Color
 from rich.segment import Segment
 from rich.style import Style
 from textual.geometry import Size
@@ -32,7 +33,7 @@ def depth_to_rgb(depth: np.ndarray, near: float | None = None, far: float | None
         return np.zeros((*d.shape, 3), np.uint8)
     lo = float(np.percentile(d[valid], 1)) if near is None else near
     hi = float(np.percentile(d[valid], 99)) if far is None else far
-    scaled = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+    scaled = np.clip((np.where(valid, d, hi) - lo) / max(hi - lo, 1e-6), 0, 1)
     grey = (255 * (1 - scaled)).astype(np.uint8)  # near is bright
     bgr = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
     out = bgr[..., ::-1].copy()
@@ -95,25 +96,25 @@ def fit_image(h: int, w: int, cells_w: int, cells_h: int) -> Fit:
 
 
 def half_block_rows(img: np.ndarray, cols: int, rows: int) -> list[list[Segment]]:
-    """Resize to cols x 2*rows pixels and turn each row pair into half-block segments."""
+    """Resize to cols x 2*rows pixels and turn each row pair into half-block segments.
+
+    Colours are quantised to 5 bits per channel and each distinct (top, bottom) pair gets one
+    Style, built once: creating rich Styles is what costs, not the segments.
+    """
     small = cv2.resize(np.ascontiguousarray(img), (cols, 2 * rows), interpolation=cv2.INTER_AREA)
     if small.ndim == 2:
         small = np.repeat(small[..., None], 3, axis=2)
-    out = []
-    cache: dict[tuple, Style] = {}
-    q = (small // 8) * 8  # quantise a little so styles are shared between cells
-    for r in range(rows):
-        top, bot = q[2 * r], q[2 * r + 1]
-        segs = []
-        for c in range(cols):
-            key = (*top[c], *bot[c])
-            st = cache.get(key)
-            if st is None:
-                st = Style(color=f"rgb({key[0]},{key[1]},{key[2]})", bgcolor=f"rgb({key[3]},{key[4]},{key[5]})")
-                cache[key] = st
-            segs.append(Segment(UPPER_HALF, st))
-        out.append(segs)
-    return out
+    q = (small.astype(np.int64) >> 3) << 3
+    packed = (q[..., 0] << 16) | (q[..., 1] << 8) | q[..., 2]  # (2*rows, cols) 24-bit colours
+    pair = (packed[0::2] << 24) | packed[1::2]  # (rows, cols): top colour, bottom colour
+    uniq, inverse = np.unique(pair, return_inverse=True)
+    styles = []
+    for key in uniq.tolist():
+        top, bot = key >> 24, key & 0xFFFFFF
+        styles.append(Style(color=Color.from_rgb(top >> 16, (top >> 8) & 255, top & 255),
+                            bgcolor=Color.from_rgb(bot >> 16, (bot >> 8) & 255, bot & 255)))
+    inverse = inverse.reshape(rows, cols)
+    return [[Segment(UPPER_HALF, styles[k]) for k in row] for row in inverse.tolist()]
 
 
 class ImageView(Widget):
