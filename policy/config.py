@@ -45,6 +45,10 @@ class SGPConfig:
     crop_min: tuple[float, float, float] = (-1.0, -1.0, -1.0)
     crop_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Workspace box in the reference frame (metres); points outside are dropped."""
+    pixel_stride: int = 2
+    """Use every k-th background pixel in both directions (objects keep all of theirs with
+    category sampling): a 240x320 frame has ~77k points for 512-1024 samples, and thinning
+    the background first makes SGP ~3x cheaper without starving any category."""
     min_depth: float = 0.05
     max_depth: float = 3.0
     """Depth readings outside this range (including 0 = no reading) are dropped."""
@@ -63,6 +67,7 @@ class SGPConfig:
         _check(len(self.crop_min) == 3 and len(self.crop_max) == 3, "crop boxes are 3-D")
         _check(all(a < b for a, b in zip(self.crop_min, self.crop_max, strict=True)), "crop_min < crop_max")
         _check(0 <= self.min_depth < self.max_depth, "0 <= min_depth < max_depth")
+        _check(self.pixel_stride >= 1, "pixel_stride must be >= 1")
 
 
 @dataclass

@@ -17,6 +17,14 @@ def _pixel_rays(h: int, w: int, fx: float, fy: float, cx: float, cy: float) -> t
     return np.broadcast_to(u[None, :], (h, w)).ravel(), np.broadcast_to(v[:, None], (h, w)).ravel()
 
 
+@lru_cache(maxsize=8)
+def stride_mask(h: int, w: int, stride: int) -> np.ndarray:
+    """Flat (h*w,) mask of every `stride`-th pixel in both directions."""
+    m = np.zeros((h, w), bool)
+    m[::stride, ::stride] = True
+    return m.ravel()
+
+
 def backproject(
     depth: np.ndarray,
     K: np.ndarray,
@@ -24,11 +32,13 @@ def backproject(
     labels: np.ndarray | None = None,
     min_depth: float = 0.05,
     max_depth: float = 3.0,
+    pixel_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Base-frame points (M, 3) float32 and their labels (M,) int32 for valid depth pixels.
 
     Depth is metres along the optical axis, 0 = no reading; K is the 3x3 intrinsics and
-    T_base_camera the 4x4 pose of the OpenCV optical frame in the base frame.
+    T_base_camera the 4x4 pose of the OpenCV optical frame in the base frame. `pixel_mask`
+    (flat, h*w) restricts the pixels used, so skipped pixels cost nothing.
     """
     if depth.ndim != 2:
         raise PolicyInputError(f"depth must be HxW, got shape {depth.shape}")
@@ -40,6 +50,8 @@ def backproject(
     rx, ry = _pixel_rays(h, w, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     z = depth.reshape(-1)
     valid = (z > min_depth) & (z < max_depth)
+    if pixel_mask is not None:
+        valid &= pixel_mask
     idx = np.flatnonzero(valid)
     z = z[idx].astype(np.float32, copy=False)
     cam = np.stack([rx[idx] * z, ry[idx] * z, z], axis=1)

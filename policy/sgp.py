@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from sgdapp.policy.config import SGPConfig
 from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
-from sgdapp.policy.pointcloud import backproject, fps_indices, random_indices
+from sgdapp.policy.pointcloud import backproject, fps_indices, random_indices, stride_mask
 
 
 @dataclass
@@ -60,26 +60,28 @@ def to_reference(points: np.ndarray, rotation: np.ndarray, origin: np.ndarray) -
     return ((points - origin) @ rotation).astype(np.float32, copy=False)
 
 
-def map_labels(raw: np.ndarray, cfg: SGPConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Raw label image values -> category indices, plus a keep mask (robot_mode 'drop')."""
+def label_table(cfg: SGPConfig, max_raw: int) -> np.ndarray:
+    """Lookup raw label -> category index; -1 = drop (robot_mode 'drop'), -2 = not allowed."""
+    lut = np.full(max(max_raw, cfg.robot_label) + 1, -2, np.int64)
+    lut[: cfg.n_objects + 1] = np.arange(cfg.n_objects + 1)
+    lut[cfg.robot_label] = {"background": 0, "category": cfg.n_objects + 1, "drop": -1}[cfg.robot_mode]
+    return lut
+
+
+def map_labels(raw: np.ndarray, cfg: SGPConfig) -> np.ndarray:
+    """Raw label values -> category indices (-1 where the robot is dropped)."""
     raw = raw.astype(np.int64, copy=False)
-    robot = raw == cfg.robot_label
-    bad = (raw < 0) | ((raw > cfg.n_objects) & ~robot)
-    if bad.any():
-        vals = np.unique(raw[bad])[:5].tolist()
+    lo, hi = (int(raw.min()), int(raw.max())) if raw.size else (0, 0)
+    if lo < 0:
+        raise PolicyInputError(f"labels must be >= 0, got {lo}")
+    cats = label_table(cfg, hi)[raw]
+    if (cats == -2).any():
+        vals = np.unique(raw[cats == -2])[:5].tolist()
         raise PolicyInputError(
             f"labels {vals} are outside 0..{cfg.n_objects} (and robot {cfg.robot_label}); "
             "the policy was configured for that many objects"
         )
-    out = raw.copy()
-    keep = np.ones(len(raw), bool)
-    if cfg.robot_mode == "background":
-        out[robot] = 0
-    elif cfg.robot_mode == "category":
-        out[robot] = cfg.n_objects + 1
-    else:
-        keep = ~robot
-    return out, keep
+    return cats
 
 
 def sample_indices(points: np.ndarray, cats: np.ndarray, cfg: SGPConfig, rng: np.random.Generator) -> np.ndarray:
@@ -87,7 +89,7 @@ def sample_indices(points: np.ndarray, cats: np.ndarray, cfg: SGPConfig, rng: np
     n = cfg.n_points
     if cfg.sampling == "uniform":
         return fps_indices(points, n, rng)
-    present = np.unique(cats)
+    present = np.flatnonzero(np.bincount(cats))
     share = n // len(present)
     extra = n - share * len(present)
     # The remainder goes to background (category 0), or the first present category without it.
@@ -128,13 +130,24 @@ def observation_cloud(
         raise PolicyInputError(f"h must have 9 numbers (TCP xyz, two fingertips xyz), got {h.shape}")
     for name, a in (("depth", depth), ("K", K), ("T_base_camera", T_base_camera), ("h", h)):
         check_finite(name, a)
-    pts, raw = backproject(depth, K, T_base_camera, labels, cfg.min_depth, cfg.max_depth)
-    cats, keep = map_labels(raw, cfg)
+    if labels is not None and np.shape(labels) != depth.shape:
+        raise PolicyInputError(f"labels shape {np.shape(labels)} does not match depth {depth.shape}")
+    cats_img = None if labels is None else map_labels(np.asarray(labels).reshape(-1), cfg)
+    mask = None
+    if cfg.pixel_stride > 1 and depth.ndim == 2:
+        mask = stride_mask(depth.shape[0], depth.shape[1], cfg.pixel_stride)
+        if cats_img is not None and cfg.sampling == "category":
+            mask = mask | (cats_img > 0)  # objects keep every pixel; only background is thinned
+    if cats_img is not None:
+        keep_px = cats_img >= 0
+        mask = keep_px if mask is None else mask & keep_px
+    cats_2d = None if cats_img is None else cats_img.reshape(depth.shape)
+    pts, cats = backproject(depth, K, T_base_camera, cats_2d, cfg.min_depth, cfg.max_depth, mask)
     rotation, origin = reference_frame(h, cfg.frame)
     pts = to_reference(pts, rotation, origin)
     lo = np.asarray(cfg.crop_min, np.float32)
     hi = np.asarray(cfg.crop_max, np.float32)
-    keep &= np.all((pts >= lo) & (pts <= hi), axis=1)
+    keep = ((pts >= lo) & (pts <= hi)).all(axis=1)
     pts, cats = pts[keep], cats[keep]
     if len(pts) == 0:
         raise EmptyCloudError(

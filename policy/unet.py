@@ -14,6 +14,37 @@ import torch
 from torch import nn
 
 
+class Conv1d(nn.Conv1d):
+    """nn.Conv1d whose no-grad forward is one matmul over stacked shifted inputs.
+
+    At batch 1 (inference) torch's CPU conv falls back to a slow generic kernel that costs
+    ~0.3 ms per call on these tiny lengths; the matmul form is several times faster. Training
+    keeps the regular conv (as fast or faster with a batch). Same weights, same function.
+    """
+
+    _mm: tuple[int, int, torch.Tensor] | None = None
+
+    def _matrix(self) -> torch.Tensor:
+        """The weight as (out, k*in), cached until the weight changes (its version counter)."""
+        key = (self.weight._version, self.weight.data_ptr())
+        if self._mm is None or self._mm[:2] != key:
+            w = self.weight.detach().permute(0, 2, 1).reshape(self.out_channels, -1).contiguous()
+            self._mm = (*key, w)
+        return self._mm[2]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled():
+            return super().forward(x)
+        k, s, p = self.kernel_size[0], self.stride[0], self.padding[0]
+        b, n_out = x.shape[0], (x.shape[-1] + 2 * p - k) // s + 1
+        xp = nn.functional.pad(x, (p, p)) if p else x
+        cols = torch.cat([xp[..., i : i + (n_out - 1) * s + 1 : s] for i in range(k)], dim=1)
+        rows = cols.transpose(1, 2).reshape(b * n_out, -1)
+        w = self._matrix()
+        out = torch.addmm(self.bias, rows, w.t()) if self.bias is not None else rows @ w.t()
+        return out.view(b, n_out, -1).transpose(1, 2)
+
+
 class StepEmbedding(nn.Module):
     """Sinusoidal diffusion-step embedding followed by a small MLP."""
 
@@ -34,7 +65,7 @@ class ConvBlock(nn.Module):
 
     def __init__(self, cin: int, cout: int, kernel: int, groups: int):
         super().__init__()
-        self.conv = nn.Conv1d(cin, cout, kernel, padding=kernel // 2)
+        self.conv = Conv1d(cin, cout, kernel, padding=kernel // 2)
         self.norm = nn.GroupNorm(groups, cout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -49,7 +80,7 @@ class FiLMResBlock(nn.Module):
         self.block1 = ConvBlock(cin, cout, kernel, groups)
         self.block2 = ConvBlock(cout, cout, kernel, groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cout * 2))
-        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.skip = Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
         self.cout = cout
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -84,7 +115,7 @@ class TemporalUNet(nn.Module):
                     [
                         FiLMResBlock(a, b, cdim, kernel, groups),
                         FiLMResBlock(b, b, cdim, kernel, groups),
-                        nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1),
+                        nn.Identity() if last else Conv1d(b, b, 3, stride=2, padding=1),
                     ]
                 )
             )
@@ -102,7 +133,7 @@ class TemporalUNet(nn.Module):
                 )
             )
         d0 = down_dims[0]
-        self.final = nn.Sequential(ConvBlock(d0, d0, kernel, groups), nn.Conv1d(d0, action_dim, 1))
+        self.final = nn.Sequential(ConvBlock(d0, d0, kernel, groups), Conv1d(d0, action_dim, 1))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         c = torch.cat([self.step(t), cond], dim=-1)

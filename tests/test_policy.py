@@ -16,6 +16,17 @@ from sgdapp.policy.synthetic import reach_episode
 from sgdapp.policy.train import TrainConfig, Trainer
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: one torch thread is faster, and far faster on a busy machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny(preset="sgd", **top):
     cfg = make_config(preset, **top)
     cfg.sgp.n_points = 64

@@ -9,6 +9,17 @@ from sgdapp.policy.sgp import gripper_yaw, observation_cloud
 from sgdapp.policy.synthetic import camera, gripper_h, render
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: one torch thread is faster, and far faster on a busy machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def scene(tcp=(0.05, -0.02, 0.3), box=(0.1, 0.05)):
     K, T = camera()
     depth, labels = render(K, T, (60, 80), np.array(box), 0.06, 0.05, np.array(tcp))

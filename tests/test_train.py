@@ -11,6 +11,17 @@ from sgdapp.policy.synthetic import reach_episode
 from sgdapp.policy.train import TrainConfig, Trainer, lr_factor, resolve_device
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: one torch thread is faster, and far faster on a busy machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def small_cfg(preset="sgd", n_points=64):
     cfg = make_config(preset)
     cfg.sgp.n_points = n_points
