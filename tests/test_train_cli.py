@@ -87,3 +87,15 @@ def test_clean_actions_drops_trailing_and_fills_gaps():
     assert out["action"][5].tolist() == [0, 0, 0, 1.0]
     with pytest.raises(CliError, match="no frame has an action"):
         clean_actions({"action": np.full((3, 4), np.nan)}, "ep")
+
+
+def test_busy_machine_trains_with_one_thread(monkeypatch, capsys):
+    from sgdapp.app.commands import train
+
+    monkeypatch.setattr(train.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(train.os, "getloadavg", lambda: (3.0, 3.0, 3.0))
+    assert train.choose_threads(None) == 1
+    assert "machine busy" in capsys.readouterr().out
+    assert train.choose_threads(2) == 2
+    monkeypatch.setattr(train.os, "getloadavg", lambda: (0.2, 0.2, 0.2))
+    assert train.choose_threads(None) is None

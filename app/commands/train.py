@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -50,6 +51,19 @@ def _fmt_time(s: float) -> str:
     return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
 
 
+def choose_threads(requested: int | None) -> int | None:
+    """All cores, unless the machine is already busy: then torch's threads wait on each other
+    and one thread was measured 10-17x faster than two on a loaded 2-core machine."""
+    if requested is not None:
+        return requested
+    cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if cores > 1 and load >= cores - 0.5:
+        print(f"machine busy (load {load:.1f} on {cores} cores): training with 1 thread (--threads to override)")
+        return 1
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from sgdapp.app.training import prepare_frames, usable_entries
     from sgdapp.policy.config import ConfigError
@@ -78,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if args.epochs:
         steps = args.epochs * -(-len(samples.obs_index) // args.batch)
     train = TrainConfig(steps=steps, batch_size=args.batch, seed=args.seed, device=args.device,
-                        checkpoint_every=args.checkpoint_every, threads=args.threads)
+                        checkpoint_every=args.checkpoint_every, threads=choose_threads(args.threads))
     if args.lr:
         train.lr = args.lr
     try:
