@@ -58,6 +58,8 @@ class TrackedObject:
     attached: bool = False
     area: int = 0  # pixels in the last mask
     tablelike: bool = False  # its colours are the table's (then the table-colour filter is off)
+    last_centre: np.ndarray | None = None  # where it was last seen, kept when every point is disproved
+    area0: int = 0  # pixels in the first mask: the size a lost object is looked for at (not its last sliver)
 
 
 def palette(lab: np.ndarray, k: int) -> np.ndarray:
@@ -108,7 +110,9 @@ class ReprojectTracker:
             raised = bool(np.count_nonzero(scene.off[m]) > 0.5 * np.count_nonzero(m))
             self.objects[k] = TrackedObject(self._subsample(pts), raised, scene.lab[m].mean(axis=0),
                                             palette(scene.lab[m], self.config.palette_size), area=int(m.sum()),
-                                            tablelike=bool(np.count_nonzero(scene.tablelike[m]) > 0.5 * m.sum()))
+                                            tablelike=bool(np.count_nonzero(scene.tablelike[m]) > 0.5 * m.sum()),
+                                            last_centre=np.median(pts, axis=0) if len(pts) else None,
+                                            area0=int(m.sum()))
         if frame.tcp is not None and frame.gripper is not None and frame.gripper > self.config.grasp_threshold:
             self._attach_near(np.asarray(frame.tcp)[:3, 3])  # started mid-grasp (deployment)
         self._prev = frame
@@ -238,19 +242,20 @@ class ReprojectTracker:
         gate[valid] = palette_distance(scene.lab[valid], obj.palette) < cfg.colour_gate
         gate = cv2.morphologyEx(gate.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
         n, comp, stats, _ = cv2.connectedComponentsWithStats(gate, connectivity=8)
-        if n <= 1 or len(obj.points) == 0:
+        if n <= 1 or obj.last_centre is None:
             return np.zeros_like(valid)
-        last = np.median(obj.points, axis=0)
+        last = obj.last_centre
         best, best_score = 0, 0.0
+        ref = max(obj.area0, obj.area, 1)
         for c in range(1, n):
             area = int(stats[c, cv2.CC_STAT_AREA])
-            if area < max(4, 0.2 * obj.area) or area > 4 * max(obj.area, 1):
+            if area < max(4, 0.1 * ref) or area > 6 * ref:
                 continue
             centre = np.median(scene.points[comp == c], axis=0)
             d = float(np.linalg.norm(centre - last))
             if d > cfg.recover_radius:
                 continue
-            score = np.exp(-d / (0.5 * cfg.recover_radius)) * np.exp(-abs(np.log(area / max(obj.area, 1))))
+            score = np.exp(-d / (0.5 * cfg.recover_radius)) * np.exp(-abs(np.log(area / ref)))
             if score > best_score:
                 best, best_score = c, score
         return comp == best if best else np.zeros_like(valid)
@@ -267,7 +272,8 @@ class ReprojectTracker:
             obj = self.objects[k]
             seed, expected, gone, keep = self._seed(frame, predicted[k])
             m = self._resegment(scene, obj, seed & ~taken, taken)
-            if m.sum() < self.config.keep_ratio * max(expected, 1) and gone > 0.5:
+            lost = len(obj.points) == 0 or (m.sum() < self.config.keep_ratio * max(expected, 1) and gone > 0.5)
+            if lost and obj.last_centre is not None:
                 # It moved away faster than the search window (a cube dropping into a hole): look for
                 # its colours near where it was, and re-segment from there.
                 found = self._recover(scene, obj, taken)
@@ -284,6 +290,8 @@ class ReprojectTracker:
                 obj.points = self._subsample(np.concatenate([obj.points[keep], new_pts]))
             if m.any():
                 obj.area = int(m.sum())
+            if len(obj.points):
+                obj.last_centre = np.median(obj.points, axis=0)
         self._prev = frame
         return compose(masks, frame.shape)
 
