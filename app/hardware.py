@@ -345,24 +345,11 @@ class RigSource:
                 self.last_state = self.rig.robot.sync()
                 self.streamer.reset(self.last_state.tcp)
             return False
-        self.rig.robot.servo_tcp(self._stream_step())
+        self.rig.robot.servo_tcp(self.streamer.step())
         self.last_state = self.rig.robot.sync()
         if self.halted.is_set():
             self.cycles_after_halt += 1
         return True
-
-    def _stream_step(self) -> np.ndarray:
-        """One streamer cycle. Ruckig 0.19 fails on some exact boundary profiles (from rest, a
-        displacement of exactly 2 j t^3, e.g. 0.02 m with a = 1, j = 10, which two 1 cm jog
-        presses produce); moving the goal by a micrometre steps off that case."""
-        try:
-            return self.streamer.step()
-        except Exception as exc:
-            if type(exc).__name__ != "RuckigError":
-                raise
-            t = self.streamer.target
-            self.streamer.set_target(t[:3] + 1e-6, t[3])
-            return self.streamer.step()
 
     def step(self, action: Action) -> Observation:
         goal = actions_to_targets(self.streamer.target[:3], [action], self.streamer.config, self.streamer.target[3])[0]
