@@ -11,6 +11,7 @@ reason kept.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -91,6 +92,10 @@ class RolloutConfig:
     control_hz: float = 10.0
     gripper_threshold: float | None = 0.5  # demos are binary open/closed; None passes values through
     extra_steps: int = 0  # steps to keep going after success
+    # A real controller halts the arm when no target arrives for its watchdog time (100 ms), and CPU
+    # inference takes longer: keep streaming the current trajectory from a thread while the policy
+    # thinks. Off for the stand-in, whose time only advances when it is stepped (deterministic).
+    stream_during_inference: bool = False
     streamer: StreamerConfig = field(default_factory=lambda: StreamerConfig(box=SIM_WORKSPACE))
 
 
@@ -108,6 +113,40 @@ class RolloutResult:
     steps_to_success: int | None
     error: str | None = None
     policy_ms: list[float] = field(default_factory=list)
+
+
+class KeepStreaming:
+    """While the block runs, a thread keeps servoing the streamer's trajectory every cycle.
+
+    The arm carries on towards (and then holds) the last target instead of being starved; the
+    main thread must not touch the robot inside the block. A fault in the thread stops the arm
+    and is raised when the block ends.
+    """
+
+    def __init__(self, robot: Robot, streamer: MotionStreamer) -> None:
+        self.robot, self.streamer = robot, streamer
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="keep-streaming", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.robot.servo_tcp(self.streamer.step())
+                self.robot.sync()
+        except BaseException as exc:  # surfaced in __exit__
+            self._error = exc
+            self.robot.stop()
+
+    def __enter__(self) -> KeepStreaming:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        if self._error is not None:
+            raise RobotError(f"streaming during inference failed: {self._error}") from self._error
 
 
 def observe(robot: Robot, camera: Camera) -> Observation:
@@ -154,7 +193,11 @@ def run_episode(robot: Robot, camera: Camera, policy: ChunkPolicy, labeler: Labe
                 history.appendleft(history[0])
             if not pending:
                 t0 = time.perf_counter()
-                chunk = policy.act(list(history))
+                if config.stream_during_inference and not dry_run:
+                    with KeepStreaming(robot, streamer):
+                        chunk = policy.act(list(history))
+                else:
+                    chunk = policy.act(list(history))
                 result.policy_ms.append(1e3 * (time.perf_counter() - t0))
                 if not chunk:
                     raise RobotError("the policy returned an empty chunk")

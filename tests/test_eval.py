@@ -116,3 +116,34 @@ def test_workspace_clamp_keeps_a_wild_policy_inside_the_box():
     run_episode(env.robot, env.camera, DownPolicy(), OracleLabeler(), cfg, success=None)
     assert env.robot.state().tcp[2, 3] >= cfg.streamer.box.lo[2] - 0.003
     env.close()
+
+
+def test_streaming_continues_while_a_slow_policy_thinks():
+    """With stream_during_inference the arm is servoed every cycle during inference."""
+    import time as _time
+
+    env = SimEnv("push", SimConfig(width=96, height=72))
+    env.reset(EVAL_SEED_BASE + 2)
+    synced = []
+    real_sync = env.robot.sync
+
+    def counting_sync():
+        synced.append(_time.perf_counter())
+        return real_sync()
+
+    env.robot.sync = counting_sync
+
+    class SlowPolicy(ZeroPolicy):
+        def act(self, history):
+            n = len(synced)
+            _time.sleep(0.15)  # longer than a UR watchdog
+            self.during = len(synced) - n
+            return [Action(np.array([0.01, 0.0, 0.0]), 0.0) for _ in range(3)]
+
+    policy = SlowPolicy()
+    run_episode(env.robot, env.camera, policy, OracleLabeler(),
+                RolloutConfig(max_steps=3, stream_during_inference=True), success=None)
+    assert policy.during > 10  # the servo loop kept running through the 150 ms of thinking
+    gaps = np.diff(synced)
+    assert gaps.max() < 0.1  # never starved for a watchdog period
+    env.close()

@@ -80,26 +80,6 @@ class HaltableRobot:
         self.close()
 
 
-class HoldDuringInference:
-    """Holds a real arm still while the policy thinks.
-
-    Inference on a CPU takes longer than the UR control program's 100 ms watchdog, and
-    `run_episode` asks for a chunk between two streamed steps, so without a hold the program
-    would halt the arm at every new chunk. Holding costs a brief pause per chunk instead.
-    """
-
-    def __init__(self, policy: ChunkPolicy, robot: Any) -> None:
-        self.policy, self.robot = policy, robot
-        self.n_obs_steps = policy.n_obs_steps
-
-    def reset(self) -> None:
-        self.policy.reset()
-
-    def act(self, history: list[Observation]) -> list:
-        self.robot.hold()
-        return self.policy.act(history)
-
-
 def obs_frame(obs: Observation):
     """An Observation as the segmenters' Frame."""
     from sgdapp.policy.segment import Frame
@@ -313,11 +293,11 @@ class DeploySession:
 
         success = self.rig.env.success if (self.rig.kind == "sim" and self.rig.env is not None) else None
         streamer = StreamerConfig(period=float(self.rig.robot.period), box=self.source.streamer.config.box)
-        config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer)
+        # A real controller's watchdog would halt the arm during CPU inference: keep streaming.
+        config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer,
+                               stream_during_inference=self.rig.kind != "sim")
         result: RolloutResult | None = None
         policy = self.policy
-        if hasattr(self.rig.robot, "hold") and not opts.dry_run:
-            policy = HoldDuringInference(policy, self.rig.robot)
         try:
             result = run_episode(self.robot, self.rig.camera, policy, labeler, config, success=success,
                                  on_step=on_step, should_stop=self.halted.is_set, dry_run=opts.dry_run)
