@@ -102,3 +102,20 @@ def test_click_segmenter_speed(scenes):
     for _ in range(3):
         ClickSegmenter().segment(frame_of(obs), pts)
     assert (time.perf_counter() - t) / 3 < 0.5
+
+
+def test_stale_calibration_falls_back_to_the_fitted_table(scenes):
+    """A bumped camera: the pose says the table is 4 cm off and tilted 4.6 degrees; RANSAC finds it."""
+    from sgdapp.policy.segment_click import analyse
+
+    c, s = np.cos(0.08), np.sin(0.08)
+    tilt = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    for task in ("pick-place", "shelf-place"):
+        obs = scenes[task][1]
+        T = obs.T_base_camera.copy()
+        T[2, 3] += 0.04
+        T[:3, :3] = tilt @ T[:3, :3]
+        frame = Frame(obs.rgb, obs.depth, obs.K, T)
+        assert analyse(frame).plane == "ransac"
+        lab = ClickSegmenter().segment(frame, clicks_for(obs.labels))
+        assert min(label_ious(lab, obs.labels, [1, 2]).values()) >= 0.8
