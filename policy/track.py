@@ -73,9 +73,13 @@ def palette(lab: np.ndarray, k: int) -> np.ndarray:
     return centres
 
 
+LIGHTNESS_WEIGHT = 0.6  # shading changes lightness far more than hue: a cube's unseen side is darker, not bluer
+
+
 def palette_distance(lab: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Lab distance of each colour (..., 3) to the nearest palette colour."""
-    d = np.linalg.norm(lab[..., None, :] - centres, axis=-1)
+    """Distance of each CIELAB colour (..., 3) to the nearest palette colour, lightness down-weighted."""
+    w = np.array([LIGHTNESS_WEIGHT, 1.0, 1.0], np.float32)
+    d = np.linalg.norm((lab[..., None, :] - centres) * w, axis=-1)
     return d.min(axis=-1)
 
 
