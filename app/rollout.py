@@ -57,8 +57,16 @@ class PolicyAdapter:
                 for row in chunk]
 
 
-def load_policy(checkpoint: str, device: str = "auto", seed: int = 0) -> PolicyAdapter:
+def load_policy(checkpoint: str, device: str = "auto", seed: int = 0, threads: int = 1) -> PolicyAdapter:
+    """Load a checkpoint for the control loop.
+
+    Inference runs at batch 1, where torch's intra-op threads cost far more than they save on a
+    CPU (measured: 50 ms with one thread, 200 ms median and 1.4 s p95 with two), so one thread.
+    """
+    import torch
     from sgdapp.policy.inference import Policy
+
+    torch.set_num_threads(threads)
 
     return PolicyAdapter(Policy.from_checkpoint(checkpoint, device=device, seed=seed))
 
