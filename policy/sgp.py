@@ -79,7 +79,7 @@ def map_labels(raw: np.ndarray, cfg: SGPConfig) -> np.ndarray:
         vals = np.unique(raw[cats == -2])[:5].tolist()
         raise PolicyInputError(
             f"labels {vals} are outside 0..{cfg.n_objects} (and robot {cfg.robot_label}); "
-            "the policy was configured for that many objects"
+            "the policy was configured for that many objects (set SGPConfig.n_objects, or --objects)"
         )
     return cats
 
