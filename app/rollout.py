@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 from sgdapp.drivers.interfaces import Action, Camera, Observation, Robot, RobotError
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, stream_chunk
-from sgdapp.sim.env import TABLE_WORKSPACE
+from sgdapp.sim.env import TABLE_WORKSPACE, sim_streamer_config
 
 
 class ChunkPolicy(Protocol):
@@ -104,7 +104,7 @@ class RolloutConfig:
     # inference takes longer: keep streaming the current trajectory from a thread while the policy
     # thinks. Off for the stand-in, whose time only advances when it is stepped (deterministic).
     stream_during_inference: bool = False
-    streamer: StreamerConfig = field(default_factory=lambda: StreamerConfig(box=SIM_WORKSPACE))
+    streamer: StreamerConfig = field(default_factory=sim_streamer_config)  # the stand-in's; a real cell passes its own
 
 
 @dataclass

@@ -235,15 +235,27 @@ def actions_to_targets(start: np.ndarray, actions: Sequence[Action], config: Str
 
 
 def stream_chunk(robot: Robot, streamer: MotionStreamer, actions: Sequence[Action],
-                 step_duration: float = 0.1) -> RobotState:
+                 step_duration: float = 0.1, relative_to: str = "measured") -> RobotState:
     """Execute a policy chunk: one target per action, `step_duration` seconds each.
 
+    With `relative_to="measured"` (the default) each delta is applied to the TCP as measured
+    when its step starts, which is how the demos' actions were made (target = measured pose +
+    delta): if the arm lags behind the stream, the targets wait for it instead of running away
+    (a policy that keeps asking for "2 cm down" while the arm is still catching up would
+    otherwise drive the target through the table). `relative_to="target"` accumulates the
+    deltas from the stream's own target (jogging by key presses).
     The gripper command of each action is sent when its step starts. Returns the last state.
     """
-    targets = actions_to_targets(streamer.target[:3], actions, streamer.config, streamer.target[3])
+    if relative_to not in ("measured", "target"):
+        raise ValueError(f"relative_to must be 'measured' or 'target', got {relative_to!r}")
     cycles = max(1, round(step_duration / streamer.config.period))
     state = robot.state()
-    for action, goal in zip(actions, targets, strict=True):
+    planned = actions_to_targets(streamer.target[:3], actions, streamer.config, streamer.target[3])
+    for i, action in enumerate(actions):
+        if relative_to == "measured":
+            goal = actions_to_targets(state.tcp[:3, 3], [action], streamer.config, streamer.target[3])[0]
+        else:
+            goal = planned[i]
         streamer.set_target(goal[:3], goal[3])
         robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
         for _ in range(cycles):

@@ -1,10 +1,11 @@
 """`SimEnv`: one task of the stand-in at the policy's 10 Hz, for experts, data and tests.
 
 A step takes an `Action` (a TCP delta in the base frame, an optional yaw delta and a gripper
-command), turns it into a TCP target clamped to the workspace box, solves IK from the current
-joint command, and streams joint targets interpolated over the 50 physics cycles of the step
-through the same `SimRobot.servo_joints` a real deployment would use at 500 Hz. The
-deployment path with Ruckig smoothing drives `env.robot` directly instead.
+command) and moves the arm exactly as a deployment does: the delta is applied to the measured
+TCP, clamped to the workspace box, and streamed through Ruckig at 500 Hz, each cycle's TCP
+target solved by IK and servoed (`drivers.motion.stream_chunk`). Demos recorded here therefore
+have the same dynamics as the policy's rollouts, which is what lets a policy trained on them
+reproduce them.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 from sgdapp.drivers.interfaces import Action, CameraInfo, Observation, RobotState
-from sgdapp.drivers.kinematics import UR5eKinematics, tool_down_pose, tool_yaw
-from sgdapp.drivers.motion import WorkspaceBox
+from sgdapp.drivers.kinematics import UR5eKinematics, tool_yaw
+from sgdapp.drivers.motion import MotionLimits, MotionStreamer, StreamerConfig, WorkspaceBox, stream_chunk
 from sgdapp.sim.camera import CameraConfig
 from sgdapp.sim.robot import HOME_Q, SimCamera, SimRobot
 from sgdapp.sim.scene import geom_labels, new_spec
@@ -23,6 +24,15 @@ from sgdapp.sim.tasks import Task, make_task
 
 # The box the stand-in's TCP may be commanded into (base frame, metres): the table's reachable part.
 TABLE_WORKSPACE = WorkspaceBox(lo=(0.22, -0.42, 0.012), hi=(0.75, 0.42, 0.45))
+# Cartesian limits of the stand-in's motion stream: well within a UR5e's, and brisk enough that a
+# 10 Hz delta of up to 2.5 cm is reached within its step.
+SIM_MOTION_LIMITS = MotionLimits(velocity=0.5, acceleration=4.0, jerk=80.0)
+
+
+def sim_streamer_config(period: float = 0.002, box: WorkspaceBox = TABLE_WORKSPACE,
+                        max_delta: float = 0.05) -> StreamerConfig:
+    """The motion stream of the stand-in: demos, evaluation and deployment all move through it."""
+    return StreamerConfig(period=period, box=box, limits=SIM_MOTION_LIMITS, max_delta=max_delta)
 
 
 @dataclass(frozen=True)
@@ -73,7 +83,8 @@ class SimEnv:
         self.seed: int | None = None
         home = self.kinematics.fk(HOME_Q)
         self.home_yaw = tool_yaw(home)
-        self._target_yaw = self.home_yaw
+        self.streamer_config = sim_streamer_config(float(self.model.opt.timestep), config.workspace, config.max_delta)
+        self.streamer = MotionStreamer(self.streamer_config, home)
 
     # --- parts ----------------------------------------------------------------------
     @property
@@ -117,7 +128,7 @@ class SimEnv:
             self.robot.step_physics()
         self.data.time = 0.0
         self.steps = 0
-        self._target_yaw = self.home_yaw
+        self.streamer.reset(self.robot.state().tcp)
         return self.observe()
 
     def step(self, action: Action) -> Observation:
@@ -126,20 +137,10 @@ class SimEnv:
                 or not np.isfinite(action.delta_yaw):
             self.robot.stop()
             raise ValueError(f"action is not finite: {action}")
-        norm = np.linalg.norm(dxyz)
-        if norm > self.config.max_delta:
-            dxyz = dxyz * (self.config.max_delta / norm)
-        state = self.robot.state()
-        target = self.config.workspace.clamp(state.tcp[:3, 3] + dxyz)
         dyaw = float(np.clip(action.delta_yaw, -self.config.max_delta_yaw, self.config.max_delta_yaw))
-        self._target_yaw += dyaw
-        q_start = self.robot.joint_command
-        q_goal = self.kinematics.ik(tool_down_pose(target, self._target_yaw), q_start)
-        self.robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
-        n = self.substeps
-        for i in range(1, n + 1):
-            self.robot.servo_joints(q_start + (q_goal - q_start) * (i / n))
-            self.robot.step_physics()
+        gripper = float(np.clip(action.gripper, 0.0, 1.0))
+        stream_chunk(self.robot, self.streamer, [Action(dxyz, gripper, dyaw, action.source)],
+                     step_duration=1.0 / self.config.control_hz)
         self.steps += 1
         return self.observe()
 

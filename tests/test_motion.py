@@ -102,7 +102,7 @@ def test_stream_chunk_moves_a_robot() -> None:
     box = WorkspaceBox(lo=tuple(start[:3, 3] - 0.2), hi=tuple(start[:3, 3] + 0.2))
     s = MotionStreamer(StreamerConfig(box=box), start)
     acts = [Action(np.array([0.01, 0.0, -0.005]), 1.0) for _ in range(4)]
-    stream_chunk(arm, s, acts, step_duration=0.1)
+    stream_chunk(arm, s, acts, step_duration=0.1, relative_to="target")
     for _ in range(300):
         arm.servo_tcp(s.step())
         arm.sync()
@@ -130,3 +130,35 @@ def test_ruckig_boundary_profiles_do_not_fail(d: float) -> None:
             s.step()
         assert s.finished
         np.testing.assert_allclose(s.position[:3], goal, atol=2e-6)
+
+
+def test_measured_deltas_wait_for_a_lagging_arm() -> None:
+    """Deltas apply to the measured TCP: an arm that cannot follow never sees its target run away."""
+    arm = KinematicArm()
+    start = arm.state().tcp
+    box = WorkspaceBox(lo=tuple(start[:3, 3] - 0.3), hi=tuple(start[:3, 3] + 0.3))
+    s = MotionStreamer(StreamerConfig(box=box), start)
+
+    class StuckArm:
+        """Takes commands, never moves (an arm blocked by the table)."""
+
+        period = arm.period
+
+        def state(self):
+            return arm.state()
+
+        def servo_tcp(self, _tcp):
+            pass
+
+        def set_gripper(self, *_a, **_k):
+            pass
+
+        def sync(self):
+            return arm.state()
+
+    acts = [Action(np.array([0.0, 0.0, -0.02]), 0.0) for _ in range(10)]
+    stream_chunk(StuckArm(), s, acts, step_duration=0.1)
+    # ten steps of "2 cm down" against a stuck arm leave the target one step below it, not 20 cm
+    assert abs(s.target[2] - (start[2, 3] - 0.02)) < 1e-9
+    with pytest.raises(ValueError):
+        stream_chunk(StuckArm(), s, acts, relative_to="sideways")
