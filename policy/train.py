@@ -31,7 +31,9 @@ class TrainConfig:
 
     steps: int = 3000
     batch_size: int = 64
-    lr: float = 1e-4
+    lr: float = 5e-4
+    """DP3 uses 1e-4 over ~36k steps; for a CPU budget of a few thousand steps 5e-4 reached a
+    lower loss (0.0096 vs 0.0144 after 1500 steps) and 12/20 vs 8/20 on the stand-in push."""
     weight_decay: float = 1e-6
     betas: tuple[float, float] = (0.95, 0.999)
     warmup_steps: int = 500
