@@ -32,11 +32,12 @@ from sgdapp.drivers.interfaces import (
     UnreachableTargetError,
 )
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, actions_to_targets, tool_yaw
+from sgdapp.sim.workspace import TABLE_WORKSPACE, sim_streamer_config
 
 ROBOTS = ("sim", "ur5e")
 CAMERAS = ("sim", "realsense")
 # The stand-in's table workspace (SimEnv's box), also a sensible default for a tabletop UR5e.
-TABLE_BOX = WorkspaceBox(lo=(0.22, -0.42, 0.012), hi=(0.75, 0.42, 0.45))
+TABLE_BOX = TABLE_WORKSPACE
 
 
 def add_hardware_args(p: argparse.ArgumentParser, task_required: bool = False) -> None:
@@ -269,7 +270,10 @@ class RigSource:
         self.control_hz = control_hz
         self._max_steps = max_steps
         period = float(rig.robot.period)
-        self.streamer = MotionStreamer(StreamerConfig(period=period, box=box), rig.robot.state().tcp)
+        # The stand-in moves through the very stream its demos and evaluations use; a real arm gets
+        # the streamer's conservative default limits.
+        config = sim_streamer_config(period, box) if rig.kind == "sim" else StreamerConfig(period=period, box=box)
+        self.streamer = MotionStreamer(config, rig.robot.state().tcp)
         self.cycles_per_step = max(1, round(1.0 / (control_hz * period)))
         self.steps = 0
         self.halted = threading.Event()
@@ -352,7 +356,9 @@ class RigSource:
         return True
 
     def step(self, action: Action) -> Observation:
-        goal = actions_to_targets(self.streamer.target[:3], [action], self.streamer.config, self.streamer.target[3])[0]
+        # Deltas apply to the measured TCP, as in SimEnv and the rollout (see drivers.motion.stream_chunk).
+        measured = (self.last_state or self.rig.robot.state()).tcp[:3, 3]
+        goal = actions_to_targets(measured, [action], self.streamer.config, self.streamer.target[3])[0]
         self.streamer.set_target(goal[:3], goal[3])
         self.set_gripper(action.gripper)  # a real gripper command is a socket round trip: only on change
         try:

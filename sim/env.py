@@ -16,23 +16,12 @@ import mujoco
 import numpy as np
 from sgdapp.drivers.interfaces import Action, CameraInfo, Observation, RobotState
 from sgdapp.drivers.kinematics import UR5eKinematics, tool_yaw
-from sgdapp.drivers.motion import MotionLimits, MotionStreamer, StreamerConfig, WorkspaceBox, stream_chunk
+from sgdapp.drivers.motion import MotionStreamer, WorkspaceBox, stream_chunk
 from sgdapp.sim.camera import CameraConfig
 from sgdapp.sim.robot import HOME_Q, SimCamera, SimRobot
 from sgdapp.sim.scene import geom_labels, new_spec
 from sgdapp.sim.tasks import Task, make_task
-
-# The box the stand-in's TCP may be commanded into (base frame, metres): the table's reachable part.
-TABLE_WORKSPACE = WorkspaceBox(lo=(0.22, -0.42, 0.012), hi=(0.75, 0.42, 0.45))
-# Cartesian limits of the stand-in's motion stream: well within a UR5e's, and brisk enough that a
-# 10 Hz delta of up to 2.5 cm is reached within its step.
-SIM_MOTION_LIMITS = MotionLimits(velocity=0.5, acceleration=4.0, jerk=80.0)
-
-
-def sim_streamer_config(period: float = 0.002, box: WorkspaceBox = TABLE_WORKSPACE,
-                        max_delta: float = 0.05) -> StreamerConfig:
-    """The motion stream of the stand-in: demos, evaluation and deployment all move through it."""
-    return StreamerConfig(period=period, box=box, limits=SIM_MOTION_LIMITS, max_delta=max_delta)
+from sgdapp.sim.workspace import TABLE_WORKSPACE, sim_streamer_config
 
 
 @dataclass(frozen=True)

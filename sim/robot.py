@@ -74,6 +74,11 @@ class SimRobot:
         self._finger_cmd = 0.0
         self._finger_rate = GRIPPER_SPEED
         self._stopped = False
+        # Velocity feed-forward: the servo's damping (-kv qd) makes a PD position servo trail a
+        # moving target by (kv/kp) * velocity; leading the command by that much cancels it, as the
+        # real controller's servo loop does. From the actuators' own gains: biasprm = (0, -kp, -kv).
+        bias = model.actuator_biasprm[self.ids.act]
+        self._lead = np.where(bias[:, 1] != 0, bias[:, 2] / np.where(bias[:, 1] != 0, bias[:, 1], 1.0), 0.0)
         self._wall_start: float | None = None
         self._sim_start = 0.0
 
@@ -151,10 +156,11 @@ class SimRobot:
         dt = self.period
         dq = np.clip(self._q_goal - self._q_cmd, -JOINT_VEL_MAX * dt, JOINT_VEL_MAX * dt)
         self._q_cmd = self._q_cmd + dq
+        lead = self._lead * (dq / dt)
         df = np.clip(self._finger_goal - self._finger_cmd, -self._finger_rate * dt, self._finger_rate * dt)
         self._finger_cmd = float(np.clip(self._finger_cmd + df, 0.0, FINGER_TRAVEL))
         d = self.data
-        d.ctrl[self.ids.act] = self._q_cmd
+        d.ctrl[self.ids.act] = np.clip(self._q_cmd + lead, JOINT_LOWER, JOINT_UPPER)
         d.ctrl[self.ids.finger_act] = self._finger_cmd
         mujoco.mj_step(self.model, d)
 

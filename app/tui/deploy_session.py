@@ -22,7 +22,6 @@ import numpy as np
 from sgdapp.app.hardware import Rig, RigSource
 from sgdapp.app.rollout import ChunkPolicy, OracleLabeler, RolloutConfig, RolloutResult, StepRecord, run_episode
 from sgdapp.drivers.interfaces import Observation, RobotError
-from sgdapp.drivers.motion import StreamerConfig
 from sgdapp.recorder.dataset import Dataset
 from sgdapp.recorder.writer import EpisodeInfo
 
@@ -292,7 +291,7 @@ class DeploySession:
                           message=f"running {time.monotonic() - started:5.1f} s: space stops the arm")
 
         success = self.rig.env.success if (self.rig.kind == "sim" and self.rig.env is not None) else None
-        streamer = StreamerConfig(period=float(self.rig.robot.period), box=self.source.streamer.config.box)
+        streamer = self.source.streamer.config  # the same stream as recording on this rig
         # A real controller's watchdog would halt the arm during CPU inference: keep streaming.
         config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer,
                                stream_during_inference=self.rig.kind != "sim")
