@@ -34,11 +34,18 @@ class Policy:
 
     @classmethod
     def from_checkpoint(
-        cls, directory: str | Path, device: str = "auto", ema: bool = True, seed: int = 0
+        cls, directory: str | Path, device: str = "auto", ema: bool = True, seed: int = 0, threads: int | None = 1
     ) -> Policy:
-        """Load a checkpoint folder (EMA weights by default). Raises CheckpointError."""
+        """Load a checkpoint folder (EMA weights by default). Raises CheckpointError.
+
+        On a CPU, `threads` sets torch's (process-wide) thread count: batch-1 inference is
+        many small ops, and one thread measured 4x faster than two (49 vs 204 ms per act);
+        None leaves it alone.
+        """
         cfg = ckpt.load_config(directory)
         dev = resolve_device(device)
+        if dev.type == "cpu" and threads:
+            torch.set_num_threads(threads)
         model = SGDModel(cfg)
         ckpt.load_model_state(model, ckpt.load_weights(directory, ema=ema), str(directory))
         return cls(cfg, model.to(dev), ckpt.load_normalizer(directory, cfg), dev, seed)
