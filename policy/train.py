@@ -64,8 +64,12 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _adamw_impl(device: torch.device) -> dict[str, bool]:
-    """The fused AdamW kernel: on a CPU the default per-tensor loop costs ~15% of a small step."""
-    return {"fused": True}
+    """The fused AdamW kernel: on a CPU the default per-tensor loop costs ~15% of a small step.
+    torch < 2.4 has no fused CPU kernel; the multi-tensor (foreach) one is the next best."""
+    major, minor = (int(x) for x in torch.__version__.split(".")[:2])
+    if device.type == "cuda" or (major, minor) >= (2, 4):
+        return {"fused": True}
+    return {"foreach": True}
 
 
 def lr_factor(step: int, total: int, warmup: int) -> float:
