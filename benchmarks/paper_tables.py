@@ -58,6 +58,7 @@ class Budget:
     steps: int
     batch: int
     demos: int = 10
+    train_args: tuple[str, ...] = ()  # extra `sgdapp train` flags, e.g. ("--lr", "5e-4")
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,8 @@ class Cell:
         return CELLS / f"{self.key}.json"
 
 
-def plan(experiments: list[str], tasks: list[str], seeds: list[int]) -> list[Cell]:
+def plan(experiments: list[str], tasks: list[str], seeds: list[int],
+         region_scales: list[float] = (1.0, 2.0, 4.0, 6.0)) -> list[Cell]:
     cells: list[Cell] = []
     for exp in experiments:
         for task in tasks:
@@ -90,7 +92,7 @@ def plan(experiments: list[str], tasks: list[str], seeds: list[int]) -> list[Cel
                     cells += [Cell(exp, task, p, seed, "k=1") for p in ("no-cat", "base-frame", "no-aug")]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
-                              for p in ("sgd", "dp3") for k in (1, 2, 4, 6)]
+                              for p in ("sgd", "dp3") for k in region_scales]
                 elif exp == "camera":
                     cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
                               for p in ("sgd", "dp3") for name, off in CAMERA_OFFSETS.items()]
@@ -128,14 +130,15 @@ def ensure_demos(task: str, budget: Budget) -> Path:
 
 
 def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float]:
-    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}"
+    extra = "_".join(a.strip("-").replace(".", "p") for a in budget.train_args)
+    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}{'_' + extra if extra else ''}"
     data = ensure_demos(task, budget)
     with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
         stamp = ckpt / "train_wall_s.txt"
         if not stamp.exists():
             t0 = time.perf_counter()
             _run([*SGDAPP, "train", str(data), "--out", str(ckpt), "--preset", preset, "--steps", str(budget.steps),
-                  "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto"],
+                  "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto", *budget.train_args],
                  WORK / "logs" / f"train_{ckpt.name}.log")
             stamp.write_text(f"{time.perf_counter() - t0:.1f}\n")
         return ckpt, float(stamp.read_text())
@@ -293,14 +296,17 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--train-args", default="", help="extra sgdapp train flags, e.g. '--lr 5e-4 --points 256'")
+    ap.add_argument("--region-scales", default="1,2,4,6")
     ap.add_argument("--ray", default=None, help="address of a Ray cluster to run the cells on")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
     if not args.report_only:
-        cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")])
+        cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
+                     [float(k) for k in args.region_scales.split(",")])
         todo = [c for c in cells if not c.path.exists()]
         print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run", flush=True)
-        budget = Budget(steps=args.steps, batch=args.batch)
+        budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
         if args.ray:
             run_ray(todo, budget, args.episodes, args.ray)
         else:
