@@ -40,6 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--include-incomplete", action="store_true", help="also train on incomplete episodes")
     p.add_argument("--include-failed", action="store_true", help="also train on episodes marked failed")
+    p.add_argument("--headless", action="store_true",
+                   help="progress lines instead of the train screen (automatic when stdout is not a terminal)")
     p.set_defaults(func=run)
 
 
@@ -106,6 +108,10 @@ def run(args: argparse.Namespace) -> int:
           f"{len(samples.obs_index)} samples, {steps} steps of batch {args.batch} "
           f"({steps / trainer.steps_per_epoch():.0f} epochs)")
     tty = sys.stdout.isatty()
+    if tty and not args.headless:
+        from sgdapp.app.tui.train_screen import TrainerJob, run_train_tui
+
+        return run_train_tui(TrainerJob(trainer, f"{args.preset} on {args.dataset}"))
     start = time.perf_counter()
 
     def show(p: Progress) -> None:
