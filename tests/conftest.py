@@ -1,4 +1,7 @@
-"""Test-wide settings: offscreen rendering, one torch thread per test process."""
+"""Test-wide settings: offscreen rendering before anything imports MuJoCo.
+
+(Torch-using test modules set one torch thread themselves.)
+"""
 
 import os
 
