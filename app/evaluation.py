@@ -79,9 +79,9 @@ def make_labeler(kind: str, env) -> Labeler:
     if kind == "oracle":
         return OracleLabeler()
     if kind == "click":
-        from sgdapp.app.masking import simulated_click_labeler
+        from sgdapp.app.masking import ClickTrackLabeler
 
-        return simulated_click_labeler(env)
+        return ClickTrackLabeler(n_objects=len(env.task.labelled_bodies))
     raise ValueError(f"unknown mask source {kind!r}; use oracle or click")
 
 

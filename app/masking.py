@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sgdapp.drivers.interfaces import Observation
 from sgdapp.policy.segment import (
     ROBOT_LABEL,
     ClickPoint,
@@ -470,3 +471,61 @@ def describe_result(r: EpisodeMaskResult) -> str:
 
         line += f"  IoU vs oracle first {fmt(r.iou_first)} mean {fmt(r.iou_mean)} last {fmt(r.iou_last)}"
     return line + f"  -> {r.entry.file} /labels"
+
+
+# --- labels for the closed loop (deploy and eval) ---------------------------------------
+def obs_frame(obs: Observation):
+    """An Observation as the segmenters' Frame."""
+    return Frame(rgb=obs.rgb, depth=obs.depth, K=obs.K, T_base_camera=obs.T_base_camera, tcp=obs.tcp,
+                 gripper=float(obs.gripper), labels=obs.labels)
+
+
+class TrackingLabeler:
+    """The accepted first-frame mask, carried on by a tracker (reproject by default)."""
+
+    def __init__(self, first: np.ndarray, tracker: Any) -> None:
+        self._first, self.tracker = np.asarray(first, np.int32), tracker
+
+    def first(self, obs: Observation) -> np.ndarray:
+        self.tracker.start(obs_frame(obs), self._first)
+        return self._first
+
+    def next(self, obs: Observation) -> np.ndarray:
+        return np.asarray(self.tracker.track(obs_frame(obs)), np.int32)
+
+
+def simulated_clicks(labels: np.ndarray, n_objects: int) -> list[ClickPoint]:
+    """One positive click per object, where a careful user would put it: the object pixel
+    farthest from the object's outline (from the renderer's labels; stand-in only)."""
+    import cv2
+
+    clicks = []
+    for k in range(1, n_objects + 1):
+        mask = (np.asarray(labels) == k).astype(np.uint8)
+        if not mask.any():
+            continue
+        dist = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        y, x = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        clicks.append(ClickPoint(float(x), float(y), True, k))
+    return clicks
+
+
+class ClickTrackLabeler:
+    """The user's path in the stand-in: one click per object on the first frame, the click
+    segmenter, then the tracker for every later frame."""
+
+    def __init__(self, n_objects: int, segmenter: str = "click", tracker: str = "reproject") -> None:
+        self.n_objects = n_objects
+        self.segmenter = make_segmenter(segmenter)
+        self.tracker = make_tracker(tracker)
+
+    def first(self, obs) -> np.ndarray:
+        if obs.labels is None:
+            raise MaskingError("simulated clicks need the renderer's labels (the stand-in)")
+        frame = obs_frame(obs)
+        labels = np.asarray(self.segmenter.segment(frame, simulated_clicks(obs.labels, self.n_objects)), np.int32)
+        self.tracker.start(frame, labels)
+        return labels
+
+    def next(self, obs) -> np.ndarray:
+        return np.asarray(self.tracker.track(obs_frame(obs)), np.int32)

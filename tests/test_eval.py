@@ -147,3 +147,29 @@ def test_streaming_continues_while_a_slow_policy_thinks():
     gaps = np.diff(synced)
     assert gaps.max() < 0.1  # never starved for a watchdog period
     env.close()
+
+
+def test_click_masks_in_the_loop_follow_the_oracle():
+    """--masks click: simulated clicks, the click segmenter, then the tracker, every step."""
+    from sgdapp.app.masking import ClickTrackLabeler, simulated_clicks
+
+    env = SimEnv("pick-place", SimConfig())
+    obs = env.reset(EVAL_SEED_BASE + 3)
+    clicks = simulated_clicks(obs.labels, 2)
+    assert [c.obj for c in clicks] == [1, 2]
+    assert all(obs.labels[int(c.y), int(c.x)] == c.obj for c in clicks)  # inside each object
+    labeler = ClickTrackLabeler(n_objects=2)
+    ious = []
+
+    def iou(a, b, k):
+        return ((a == k) & (b == k)).sum() / max(((a == k) | (b == k)).sum(), 1)
+
+    lab = labeler.first(obs)
+    ious.append(iou(lab, obs.labels, 1))
+    expert = make_expert(env)
+    for _ in range(30):
+        obs = env.step(expert.act(obs))
+        lab = labeler.next(obs)
+    ious.append(iou(lab, obs.labels, 1))
+    assert min(ious) > 0.6, ious
+    env.close()

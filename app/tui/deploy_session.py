@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from sgdapp.app.hardware import Rig, RigSource
+from sgdapp.app.masking import TrackingLabeler, obs_frame
 from sgdapp.app.rollout import ChunkPolicy, OracleLabeler, RolloutConfig, RolloutResult, StepRecord, run_episode
 from sgdapp.drivers.interfaces import Observation, RobotError
 from sgdapp.recorder.dataset import Dataset
@@ -77,28 +78,6 @@ class HaltableRobot:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def obs_frame(obs: Observation):
-    """An Observation as the segmenters' Frame."""
-    from sgdapp.policy.segment import Frame
-
-    return Frame(rgb=obs.rgb, depth=obs.depth, K=obs.K, T_base_camera=obs.T_base_camera, tcp=obs.tcp,
-                 gripper=float(obs.gripper), labels=obs.labels)
-
-
-class TrackingLabeler:
-    """The accepted first-frame mask, carried on by a tracker (reproject by default)."""
-
-    def __init__(self, first: np.ndarray, tracker: Any) -> None:
-        self._first, self.tracker = np.asarray(first, np.int32), tracker
-
-    def first(self, obs: Observation) -> np.ndarray:
-        self.tracker.start(obs_frame(obs), self._first)
-        return self._first
-
-    def next(self, obs: Observation) -> np.ndarray:
-        return np.asarray(self.tracker.track(obs_frame(obs)), np.int32)
 
 
 @dataclass
