@@ -69,21 +69,6 @@ def check_resume(ds: Dataset, task: str, robot: str, camera: Any) -> int:
     return len(entries)
 
 
-def update_entry(ds: Dataset, entry_id: int, **changes: Any) -> EpisodeEntry:
-    """Change fields of one index entry (success mark, completeness, note) and save the index.
-
-    The recorder has no public setter for these yet; the index is the dataset's authority
-    (training filters on it), so the marks live there.
-    """
-    entry = next((e for e in ds.entries if e.id == entry_id), None)
-    if entry is None:
-        raise DatasetError(f"{ds.index_path}: no episode {entry_id} in the index")
-    for k, v in changes.items():
-        setattr(entry, k, v)
-    ds._save()
-    return entry
-
-
 @dataclass
 class Snapshot:
     """What the screen shows; replaced (never mutated) by the control thread."""
@@ -275,7 +260,7 @@ class RecordSession:
             if last is None:
                 self._publish(message="no episode to mark yet")
                 return
-            entry = update_entry(self.ds, last.id, success=bool(arg))
+            entry = self.ds.update_entry(last.id, success=bool(arg))
             self._publish(last=entry, entries=sorted(self.ds.entries, key=lambda e: e.id),
                           message=f"episode {entry.id} marked {'success' if arg else 'failure'}")
 
@@ -331,7 +316,7 @@ class RecordSession:
             entry = None
             if len(self.ds.entries) > n_before:
                 newest = max(self.ds.entries, key=lambda e: e.id)
-                entry = update_entry(self.ds, newest.id, complete=False, success=False)
+                entry = self.ds.update_entry(newest.id, complete=False, success=False)
             kept = (f"episode {entry.id} kept, marked incomplete" if entry is not None
                     else "the partial file stays in episodes/: run `sgdapp dataset repair`")
             self._publish(mode="error", last=entry, episode=len(self.ds.entries),
@@ -341,7 +326,7 @@ class RecordSession:
             return
         halted = self.source.halted.is_set()
         if halted:
-            entry = update_entry(self.ds, entry.id, note=(entry.note + " halted by the operator").strip())
+            entry = self.ds.update_entry(entry.id, note=(entry.note + " halted by the operator").strip())
         self.seed += 1
         verdict = {True: "success", False: "failed", None: "unmarked"}[entry.success]
         self._publish(mode="halted" if halted else "idle", last=entry, episode=len(self.ds.entries),
