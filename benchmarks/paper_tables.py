@@ -203,7 +203,9 @@ def markdown(table: dict) -> str:
              "never overlap the demo seeds (demos: 10 expert episodes, seeds from 0, k = 1).", ""]
     for exp, rows in table.items():
         budget = rows[0]["budget"]
-        lines += [f"## {exp}", "", f"Budget: {budget['steps']} steps of batch {budget['batch']}.", "",
+        extra = " ".join(budget.get("train_args", []))
+        lines += [f"## {exp}", "", f"Budget: {budget['steps']} steps of batch {budget['batch']}"
+                  f"{' (' + extra + ')' if extra else ''}; preset defaults otherwise (small network, 3.62M).", "",
                   "| task | preset | setting | success % | per seed | episodes/seed | train min |",
                   "|---|---|---|---|---|---|---|"]
         for r in rows:
