@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 import resource
 import statistics
+import tempfile
 import time
 
 CPU_TIMES: list[float] = []
@@ -57,7 +58,7 @@ def _train_case(size: str, batch: int, points: int, reps: int, threads: int, q) 
         episode_start=torch.tensor([0, 100, 200, 300, 400]).numpy(),
     )
     tr = Trainer(cfg, TrainConfig(steps=10**6, batch_size=batch, checkpoint_every=0, device="cpu"), frames,
-                 make_samples(frames, cfg), "/tmp/sgdapp-bench-unused")
+                 make_samples(frames, cfg), os.path.join(tempfile.gettempdir(), "sgdapp-bench-unused"))
     steps = _timed(tr.train_step, reps)
     step_cpu = min(CPU_TIMES)
     # parts of a step, measured apart
