@@ -36,8 +36,6 @@ from sgdapp.sim.workspace import TABLE_WORKSPACE, sim_streamer_config
 
 ROBOTS = ("sim", "ur5e")
 CAMERAS = ("sim", "realsense")
-# The stand-in's table workspace (SimEnv's box), also a sensible default for a tabletop UR5e.
-TABLE_BOX = TABLE_WORKSPACE
 
 
 def add_hardware_args(p: argparse.ArgumentParser, task_required: bool = False) -> None:
@@ -265,7 +263,7 @@ class RigSource:
     """
 
     def __init__(self, rig: Rig, control_hz: float = 10.0, max_steps: int | None = None,
-                 box: WorkspaceBox = TABLE_BOX) -> None:
+                 box: WorkspaceBox = TABLE_WORKSPACE) -> None:  # the stand-in's table, a sane tabletop default
         self.rig = rig
         self.control_hz = control_hz
         self._max_steps = max_steps

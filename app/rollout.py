@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 from sgdapp.drivers.interfaces import Action, Camera, Observation, Robot, RobotError
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, stream_chunk
-from sgdapp.sim.workspace import TABLE_WORKSPACE, sim_streamer_config
+from sgdapp.sim.workspace import sim_streamer_config
 
 
 class ChunkPolicy(Protocol):
@@ -90,8 +90,6 @@ class OracleLabeler:
     next = first
 
 
-# The stand-in's workspace; on a real cell it comes from the deploy configuration.
-SIM_WORKSPACE = TABLE_WORKSPACE
 
 
 @dataclass(frozen=True)
