@@ -17,7 +17,7 @@ import os
 import re
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -229,9 +229,11 @@ class Dataset:
         self._index = index
         self.entries = [EpisodeEntry.from_json(e, self.root) for e in index.get("episodes", [])]
 
-    def _save(self) -> None:
+    def _save(self, entries: list[EpisodeEntry] | None = None) -> None:
+        """Write the index atomically; with `entries`, those become `self.entries` only once on disk."""
         self._require_lock()
-        self._index["episodes"] = [e.to_json() for e in sorted(self.entries, key=lambda e: e.id)]
+        entries = self.entries if entries is None else entries
+        self._index["episodes"] = [e.to_json() for e in sorted(entries, key=lambda e: e.id)]
         self._index["updated"] = _now()
         tmp = self.root / f".{INDEX_NAME}.tmp"
         with open(tmp, "w") as fh:
@@ -241,6 +243,7 @@ class Dataset:
             os.fsync(fh.fileno())
         os.replace(tmp, self.index_path)
         _fsync_dir(self.root)
+        self.entries = entries
 
     # -- writing ---------------------------------------------------------------------------
     def next_id(self) -> int:
@@ -264,8 +267,7 @@ class Dataset:
         report: WriteReport = writer.close(success=success, note=note)
         entry = self._entry_for(writer.path, report.frames, report.duration, success, True, report.dropped,
                                 writer.info.task, writer.info.seed, note)
-        self.entries.append(entry)
-        self._save()
+        self._save([*self.entries, entry])
         return entry
 
     def _entry_for(self, path: Path, frames: int, duration: float, success: bool | None, complete: bool,
@@ -288,13 +290,17 @@ class Dataset:
         if bad:
             raise DatasetError(f"{self.index_path}: cannot change {', '.join(sorted(bad))} of an episode "
                                f"(editable: {', '.join(sorted(self._EDITABLE))})")
-        entry = next((e for e in self.entries if e.id == entry_id), None)
-        if entry is None:
+        return self._replace_entry(entry_id, **changes)
+
+    def _replace_entry(self, entry_id: int, **changes: Any) -> EpisodeEntry:
+        """Swap in a changed copy of an entry after the index is on disk: entries already handed out
+        (to a UI thread, say) are never mutated, so nobody sees a mark that is not saved yet."""
+        old = next((e for e in self.entries if e.id == entry_id), None)
+        if old is None:
             raise DatasetError(f"{self.index_path}: no episode {entry_id} in the index")
-        for k, v in changes.items():
-            setattr(entry, k, v)
-        self._save()
-        return entry
+        new = replace(old, **changes)
+        self._save([new if e is old else e for e in self.entries])
+        return new
 
     def discard(self, writer: EpisodeWriter) -> Path:
         """Abandon an episode being written: close it and move it to the trash, unindexed."""
@@ -311,8 +317,7 @@ class Dataset:
         last = max(self.entries, key=lambda e: e.id)
         if last.path.exists():
             self._to_trash(last.path)
-        self.entries.remove(last)
-        self._save()
+        self._save([e for e in self.entries if e is not last])
         return last
 
     def _to_trash(self, path: Path) -> Path:
@@ -385,10 +390,7 @@ class Dataset:
         if current is None:
             raise DatasetError(f"{self.index_path}: no episode {entry.id} in the index")
         replace_labels(current.path, labels, source=source, objects=objects)
-        current.sha256 = sha256_of(current.path)
-        entry.sha256 = current.sha256
-        self._save()
-        return current
+        return self._replace_entry(entry.id, sha256=sha256_of(current.path))
 
 
 class _Lock:

@@ -286,8 +286,12 @@ def test_discard_while_recording_keeps_the_index(ds3):
 
 
 def test_update_entry_marks_in_the_index(ds3):
+    handed_out = next(e for e in ds3.entries if e.id == 1)
+    was = handed_out.success
     with ds3.lock():
-        ds3.update_entry(1, success=True, note="operator says fine")
+        new = ds3.update_entry(1, success=True, note="operator says fine")
+        # another thread holding the old entry never sees a mark before it is on disk
+        assert handed_out.success == was and new.success is True and new in ds3.entries
         with pytest.raises(DatasetError, match="cannot change sha256"):
             ds3.update_entry(1, sha256="0" * 64)
         with pytest.raises(DatasetError, match="no episode 9"):
