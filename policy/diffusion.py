@@ -75,8 +75,9 @@ class SGDModel(nn.Module):
         x = torch.randn(shape, generator=generator, device=generator.device).to(dev)
         sched = self.infer_scheduler
         sched.set_timesteps(self.cfg.diffusion.inference_steps)
-        for t in sched.timesteps:
-            out = self.unet(x, t.expand(b).to(dev), cond)
+        films = self.unet.film_table(sched.timesteps.to(dev), cond)
+        for t, film in zip(sched.timesteps, films, strict=True):
+            out = self.unet.denoise(x, film)
             x = sched.step(out, t, x).prev_sample
         return x
 

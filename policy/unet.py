@@ -83,9 +83,10 @@ class FiLMResBlock(nn.Module):
         self.skip = Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
         self.cout = cout
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """`film` is this block's `self.film(condition)`, (B, 2 * cout): see TemporalUNet.films."""
         y = self.block1(x)
-        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
         y = self.block2(y * scale + bias)
         return y + self.skip(x)
 
@@ -135,17 +136,55 @@ class TemporalUNet(nn.Module):
         d0 = down_dims[0]
         self.final = nn.Sequential(ConvBlock(d0, d0, kernel, groups), Conv1d(d0, action_dim, 1))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def res_blocks(self) -> list[FiLMResBlock]:
+        """Every FiLM block in the order `denoise` runs them."""
+        blocks: list[FiLMResBlock] = []
+        for res1, res2, _ in self.down:
+            blocks += [res1, res2]
+        blocks += list(self.mid)
+        for res1, res2, _ in self.up:
+            blocks += [res1, res2]
+        return blocks
+
+    def films(self, t: torch.Tensor, cond: torch.Tensor) -> list[torch.Tensor]:
+        """Each block's FiLM scale and bias for diffusion steps t (B,) and condition (B, C)."""
         c = torch.cat([self.step(t), cond], dim=-1)
+        return [block.film(c) for block in self.res_blocks()]
+
+    def film_table(self, timesteps: torch.Tensor, cond: torch.Tensor) -> list[list[torch.Tensor]]:
+        """`films(t, cond)` for every t of a sampler's schedule (S,) and one condition (B, C).
+
+        The FiLM input is Mish of [step embedding, condition], and Mish is elementwise, so each
+        block's linear layer splits into a step part and a condition part: one small matmul per
+        block for all S steps instead of S full ones. At batch 1 these weights are about a third
+        of what a denoising call reads from memory, so the sampling loop gets that much cheaper.
+        """
+        s = nn.functional.mish(self.step(timesteps))  # (S, step_dim)
+        mc = nn.functional.mish(cond)  # (B, C)
+        d = s.shape[-1]
+        per_block = []
+        for block in self.res_blocks():
+            lin = block.film[1]
+            step_part = s @ lin.weight[:, :d].t()  # (S, 2 cout)
+            cond_part = torch.addmm(lin.bias, mc, lin.weight[:, d:].t())  # (B, 2 cout)
+            per_block.append(step_part[:, None, :] + cond_part[None])
+        return [[f[i] for f in per_block] for i in range(len(timesteps))]
+
+    def denoise(self, x: torch.Tensor, films: list[torch.Tensor]) -> torch.Tensor:
+        """The U-Net on (B, H, D) with precomputed FiLM parameters (from `films` or `film_table`)."""
+        f = iter(films)
         x = x.transpose(1, 2)
         skips = []
         for res1, res2, down in self.down:
-            x = res2(res1(x, c), c)
+            x = res2(res1(x, next(f)), next(f))
             skips.append(x)
             x = down(x)
         for block in self.mid:
-            x = block(x, c)
+            x = block(x, next(f))
         for res1, res2, up in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = up(res2(res1(x, c), c))
+            x = up(res2(res1(x, next(f)), next(f)))
         return self.final(x).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.denoise(x, self.films(t, cond))

@@ -90,6 +90,23 @@ def test_model_shapes():
     assert loss.ndim == 0 and torch.isfinite(loss)
 
 
+def test_film_table_is_the_per_step_unet():
+    """The sampler's precomputed FiLM table gives the U-Net's own output at every DDIM step."""
+    cfg = tiny()
+    cfg.model.down_dims = (32, 64, 64)  # three levels: every kind of block is in the table
+    m = SGDModel(cfg)
+    with torch.no_grad():
+        for p in m.parameters():  # away from the near-zero init so a wrong split would show
+            p.add_(torch.randn_like(p) * 0.1)
+        cond, x = torch.randn(2, 2 * (32 + 32)), torch.randn(2, 4, 4)
+        steps = torch.tensor([99, 60, 30, 0])
+        table = m.unet.film_table(steps, cond)
+        for t, films in zip(steps, table, strict=True):
+            want = m.unet(x, t.expand(2), cond)
+            torch.testing.assert_close(m.unet.denoise(x, films), want, rtol=1e-5, atol=1e-5)
+            assert want.abs().max() > 1e-2
+
+
 def test_horizon_16_and_delta_yaw_shapes():
     cfg = tiny(horizon=16, n_action_steps=8, use_delta_yaw=True)
     m = SGDModel(cfg)
