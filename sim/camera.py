@@ -142,7 +142,9 @@ class RGBDLRenderer:
     camera: CameraConfig
     label_of_geom: np.ndarray  # (ngeom + 1,) int32, the last entry for "no geom"
     camera_id: int = 0
+    hide_sites: bool = False  # MetaWorld draws goal markers as sites; a real camera never sees them
     _renderer: object = field(init=False, repr=False)
+    _option: object = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         import mujoco
@@ -156,10 +158,13 @@ class RGBDLRenderer:
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+        if self.hide_sites:
+            self._option = mujoco.MjvOption()
+            self._option.sitegroup[:] = 0
 
     def render(self, data, want_rgb: bool = True, want_depth: bool = True, want_labels: bool = True):
         r = self._renderer
-        r.update_scene(data, camera=self.camera_id)
+        r.update_scene(data, camera=self.camera_id, scene_option=self._option)
         rgb = depth = labels = None
         if want_rgb:
             rgb = r.render().copy()

@@ -1,0 +1,99 @@
+"""`sgdapp metaworld record|eval`: the MetaWorld benchmark (needs the .venv-mw environment).
+
+`record` writes scripted expert demos to a dataset that `sgdapp train` reads unchanged;
+`eval` rolls a checkpoint out on evaluation seeds. MetaWorld is imported only when a
+subcommand runs, so the main environment (without it) still lists the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from sgdapp.app.arg_types import camera_offset, region_scale
+from sgdapp.app.errors import CliError
+
+INSTALL_HINT = "MetaWorld is not installed here: run `bash scripts/setup_metaworld.sh` and use .venv-mw/bin/sgdapp"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("metaworld", help="MetaWorld benchmark: record scripted demos, evaluate a checkpoint",
+                       description="The paper's MetaWorld tasks through sgdapp's recorder and policy.")
+    mw = p.add_subparsers(dest="mw_command", required=True)
+    r = mw.add_parser("record", help="record successful scripted-expert demos to a dataset")
+    r.add_argument("--task", required=True)
+    r.add_argument("--out", required=True, type=Path, help="dataset folder")
+    r.add_argument("--demos", type=int, default=10, help="successful demos to keep (default %(default)s)")
+    r.add_argument("--first-seed", type=int, default=0, help="first demo seed (demo seeds count up from here)")
+    r.set_defaults(func=cmd_record)
+    e = mw.add_parser("eval", help="closed-loop rollouts of a checkpoint on evaluation seeds")
+    e.add_argument("--ckpt", required=True, type=Path)
+    e.add_argument("--task", required=True)
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--seed", type=int, default=0, help="evaluation seed (selects a disjoint set of scenes)")
+    e.add_argument("--region-scale", type=region_scale, default=1.0, help="object start region area scale k")
+    e.add_argument("--camera-offset", type=camera_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz")
+    e.add_argument("--steps", type=int, default=None, help="episode length (default: 200, as DP3)")
+    e.add_argument("--demos", type=Path, default=None, help="the training dataset: check its seeds are disjoint")
+    e.add_argument("--out", type=Path, default=None, help="write the JSON report here")
+    e.set_defaults(func=cmd_eval)
+
+
+def _imports():
+    try:
+        import metaworld  # noqa: F401
+    except ImportError:
+        raise CliError(INSTALL_HINT) from None
+    from sgdapp.app import metaworld_run
+    from sgdapp.sim import metaworld as mw
+
+    return metaworld_run, mw
+
+
+def _check_task(task: str, mw) -> None:
+    if task not in mw.TASKS:
+        raise CliError(f"unknown MetaWorld task {task!r}; choose from {', '.join(mw.TASKS)}")
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    run, mw = _imports()
+    _check_task(args.task, mw)
+    if args.demos < 1:
+        raise CliError("--demos must be at least 1")
+    try:
+        rep = run.record_demos(args.task, args.out, n=args.demos, first_seed=args.first_seed)
+    except (RuntimeError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(asdict(rep), indent=2))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    run, mw = _imports()
+    from sgdapp.policy.errors import PolicyError
+
+    _check_task(args.task, mw)
+    if args.episodes < 1:
+        raise CliError("--episodes must be at least 1")
+    if not args.ckpt.is_dir():
+        raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+    demo_seeds = None
+    if args.demos is not None:
+        from sgdapp.recorder.dataset import Dataset
+
+        demo_seeds = [e.seed for e in Dataset.open(args.demos).episodes() if e.seed is not None]
+    cfg = mw.MetaWorldConfig(region_scale=args.region_scale, camera_offset=tuple(args.camera_offset),
+                             max_steps=args.steps or mw.EPISODE_STEPS)
+    try:
+        rep = run.evaluate(args.ckpt, args.task, args.episodes, args.seed, cfg, demo_seeds=demo_seeds)
+    except PolicyError as exc:
+        raise CliError(f"cannot evaluate {args.ckpt}: {exc}") from None
+    report = asdict(rep)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2))
+    print(f"{args.task}: {rep.successes}/{rep.episodes} successful ({100 * rep.success_rate:.0f}%, 95% CI "
+          f"{100 * rep.ci95_low:.0f}-{100 * rep.ci95_high:.0f}%), k={rep.region_scale:g}, {rep.wall_s:.0f} s")
+    return 0

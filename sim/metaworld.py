@@ -1,0 +1,258 @@
+"""MetaWorld v3 as an sgdapp observation source: the paper's benchmark through our contracts.
+
+A `MetaWorldEnv` wraps one goal-observable MetaWorld task and speaks `drivers.interfaces`:
+
+* **Camera**: `corner2` rendered by our own `RGBDLRenderer` (colour, depth in metres along the
+  optical axis, 0 where nothing is hit, and a label image), 128x128 by default as in DP3. K
+  follows from the model's vertical field of view; `T_base_camera` is the OpenCV optical frame
+  in the MetaWorld world frame, which is our "base" here. Goal markers (sites) are hidden.
+* **Labels**: the task's object bodies (and their subtrees) get 1..N in the order of
+  `TASKS[name].objects`; every geom under the Sawyer's `base` body gets `ROBOT_LABEL`; the
+  table, walls and floor are 0. Fixtures the task acts *on* (the shelf, the coffee machine, the
+  goal, the wall) count as task objects because the motion depends on where they are.
+* **h**: TCP (MetaWorld's `tcp_center`, the mid-point of the finger sites) then the right and
+  left finger sites: three points, like the stand-in's.
+* **Action**: ours is delta xyz in metres plus gripper 0 open .. 1 closed; MetaWorld's is
+  [-1, 1]^4 with xyz scaled by `action_scale` (1 cm) and grab effort -1 open .. +1 closed.
+  `to_metaworld` / `from_metaworld` convert; demos store MetaWorld's clipped command.
+* **Seeding**: `env.reset(seed=...)` is ignored by metaworld 3.1.1, so each reset seeds the
+  env's own generator (`env.seed`) and turns on `seeded_rand_vec`; one seed, one scene.
+* **Settings**: `region_scale` k multiplies the area of the object's start rectangle (the first
+  x, y of `_random_reset_space`; k = 1 is the demonstrated region); `camera_offset` moves
+  `corner2` like the stand-in's offsets (metres in the base frame, degrees about the point on
+  the table the camera looks at), through `model.cam_pos/cam_quat` and `mj_forward`.
+* **Robot state**: the Sawyer has 7 joints; `q` carries the first 6 (our contract's size) and
+  `extras['sawyer_q']` all 7. The policy never reads q.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sgdapp.drivers.interfaces import Action, CameraInfo, Observation, gripper_points
+from sgdapp.sim.camera import CV_TO_MJ, CameraConfig, RGBDLRenderer, rotation_xyz
+
+ROBOT_LABEL = 255
+EPISODE_STEPS = 200
+"""DP3 and the paper evaluate MetaWorld with 200-step episodes (MetaWorld allows 500)."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    env_name: str  # MetaWorld's name, without "-goal-observable"
+    objects: tuple[str, ...]  # labelled bodies, label 1..N in this order
+
+
+TASKS: dict[str, TaskSpec] = {
+    "dial-turn": TaskSpec("dial-turn-v3", ("dial",)),
+    "disassemble": TaskSpec("disassemble-v3", ("RoundNut", "peg")),
+    "coffee-pull": TaskSpec("coffee-pull-v3", ("obj", "coffee_machine")),
+    "soccer": TaskSpec("soccer-v3", ("soccer_ball", "goal_whole")),
+    "sweep-into": TaskSpec("sweep-into-v3", ("obj",)),
+    "hand-insert": TaskSpec("hand-insert-v3", ("obj",)),
+    "pick-place": TaskSpec("pick-place-v3", ("obj",)),
+    "push": TaskSpec("push-v3", ("obj",)),
+    "shelf-place": TaskSpec("shelf-place-v3", ("obj", "shelf")),
+    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object")),
+    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall")),
+}
+"""The paper's 11 MetaWorld tasks by our names. Goals that are only sites (push, pick-place,
+sweep-into's hole, hand-insert's box is a geom of the table) are not visible to any camera."""
+
+
+@dataclass(frozen=True)
+class MetaWorldConfig:
+    width: int = 128
+    height: int = 128
+    camera: str = "corner2"
+    region_scale: float = 1.0
+    camera_offset: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    max_steps: int = EPISODE_STEPS
+
+    def __post_init__(self) -> None:
+        if self.region_scale <= 0:
+            raise ValueError("region_scale must be positive")
+        if len(self.camera_offset) != 6:
+            raise ValueError("camera_offset needs 6 numbers (tx, ty, tz m; rx, ry, rz deg)")
+
+
+def to_metaworld(action: Action, action_scale: float) -> np.ndarray:
+    """Our action -> MetaWorld's [-1, 1]^4 (xyz / action_scale, grab effort 2g - 1)."""
+    xyz = np.asarray(action.delta_xyz, np.float64) / action_scale
+    return np.clip(np.array([*xyz, 2.0 * float(action.gripper) - 1.0]), -1.0, 1.0).astype(np.float32)
+
+
+def from_metaworld(a: np.ndarray, action_scale: float, source: str = "expert") -> Action:
+    """MetaWorld's command (clipped to [-1, 1] as the env does) -> our metres and 0..1 gripper."""
+    a = np.clip(np.asarray(a, np.float64).reshape(4), -1.0, 1.0)
+    return Action(delta_xyz=a[:3] * action_scale, gripper=float((a[3] + 1.0) / 2.0), source=source)
+
+
+def scaled_region(low: np.ndarray, high: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """The reset box with the object's start rectangle (entries 0 and 1: its x and y) scaled to k
+    times its area about its centre, as the stand-in's region scale does; goals and heights stay."""
+    low, high = np.array(low, np.float64), np.array(high, np.float64)
+    centre, half = (low[:2] + high[:2]) / 2, (high[:2] - low[:2]) / 2
+    s = float(np.sqrt(k))
+    low[:2], high[:2] = centre - s * half, centre + s * half
+    return low, high
+
+
+def look_at_table(position: np.ndarray, R_cv: np.ndarray) -> np.ndarray:
+    """Where the optical axis meets the table plane z = 0 (the pivot of camera rotations)."""
+    forward = R_cv[:, 2]
+    if forward[2] >= -1e-6:
+        return position + forward  # looking up or level: pivot one metre ahead
+    return position + forward * (-position[2] / forward[2])
+
+
+def ensure_gl() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+class MetaWorldEnv:
+    """One MetaWorld task with our observation, action and seeding conventions."""
+
+    def __init__(self, task: str, config: MetaWorldConfig | None = None) -> None:
+        if task not in TASKS:
+            raise ValueError(f"unknown MetaWorld task {task!r}; choose from {', '.join(TASKS)}")
+        ensure_gl()
+        import mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+        from metaworld.policies import ENV_POLICY_MAP
+        from sgdapp.sim.scene import geom_labels
+
+        self.name, self.spec, self.config = task, TASKS[task], config or MetaWorldConfig()
+        self._mj = mujoco
+        self.env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.spec.env_name}-goal-observable"](seed=0)
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        space = self.env._random_reset_space
+        self.nominal_region = (np.array(space.low, np.float64), np.array(space.high, np.float64))
+        if self.config.region_scale != 1.0:
+            from gymnasium.spaces import Box
+
+            lo, hi = scaled_region(*self.nominal_region, self.config.region_scale)
+            self.env._random_reset_space = Box(lo, hi, dtype=np.float64)
+        self.expert = ENV_POLICY_MAP[self.spec.env_name]()
+        self.model, self.data = self.env.model, self.env.data
+        self.action_scale = float(self.env.action_scale)
+        self.camera_id = int(self.model.camera(self.config.camera).id)
+        self.nominal_camera = (self.model.cam_pos[self.camera_id].copy(), self.model.cam_quat[self.camera_id].copy())
+        self._apply_camera_offset()
+        far = float(self.model.vis.map.zfar * self.model.stat.extent)
+        cam = CameraConfig(width=self.config.width, height=self.config.height,
+                           fovy_deg=float(self.model.cam_fovy[self.camera_id]), far=far, name=self.config.camera)
+        self.label_of_geom = geom_labels(self.model, list(self.spec.objects))
+        self.renderer = RGBDLRenderer(self.model, cam, self.label_of_geom, self.camera_id, hide_sites=True)
+        self._camera_config = cam
+        self._sites = [self.model.site(n).id for n in ("rightEndEffector", "leftEndEffector")]
+        self._fingers = [self.model.joint(n).qposadr[0] for n in ("r_close", "l_close")]
+        self._finger_ranges = [self.model.jnt_range[self.model.joint(n).id] for n in ("r_close", "l_close")]
+        self._hand = self.model.body("hand").id
+        self.steps = 0
+        self.seed: int | None = None
+        self.last_info: dict[str, Any] = {}
+        self._raw_obs: np.ndarray | None = None
+
+    # -- camera --------------------------------------------------------------------------
+    def _apply_camera_offset(self) -> None:
+        """Move the model camera by the configured offset (then mj_forward updates cam_xpos)."""
+        pos, quat = self.nominal_camera
+        off = np.asarray(self.config.camera_offset, np.float64)
+        if np.any(off):
+            R_mj = np.zeros(9)
+            self._mj.mju_quat2Mat(R_mj, quat)
+            R_cv = R_mj.reshape(3, 3) @ CV_TO_MJ
+            pivot = look_at_table(pos, R_cv)
+            R = rotation_xyz(*np.deg2rad(off[3:]))
+            new_pos = pivot + R @ (pos - pivot) + off[:3]
+            new_quat = np.zeros(4)
+            self._mj.mju_mat2Quat(new_quat, np.ascontiguousarray(R @ R_mj.reshape(3, 3)).reshape(-1))
+            self.model.cam_pos[self.camera_id], self.model.cam_quat[self.camera_id] = new_pos, new_quat
+        self._mj.mj_forward(self.model, self.data)
+
+    def camera_info(self) -> CameraInfo:
+        """Intrinsics and the camera's current pose (it sits in the world, so it never moves)."""
+        T = np.eye(4)
+        T[:3, :3] = self.data.cam_xmat[self.camera_id].reshape(3, 3) @ CV_TO_MJ
+        T[:3, 3] = self.data.cam_xpos[self.camera_id]
+        c = self._camera_config
+        return CameraInfo(c.width, c.height, c.K, T, c.name)
+
+    # -- episode -------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        """A new scene for `seed` (deterministic: the same seed gives the same scene)."""
+        self.env.seed(int(seed))
+        self.env.seeded_rand_vec = True
+        self.env._freeze_rand_vec = False
+        self._raw_obs, _ = self.env.reset()
+        self._mj.mj_forward(self.model, self.data)
+        self.steps, self.seed, self.last_info = 0, int(seed), {}
+        self.expert = type(self.expert)()
+        return self.observe()
+
+    def step(self, action: Action) -> tuple[Observation, dict[str, Any]]:
+        """Apply one action (one MetaWorld step: 5 physics steps of 2.5 ms)."""
+        return self.step_raw(to_metaworld(action, self.action_scale))
+
+    def step_raw(self, a: np.ndarray) -> tuple[Observation, dict[str, Any]]:
+        if self._raw_obs is None:
+            raise RuntimeError("reset() the environment first")
+        self._raw_obs, _, _, _, info = self.env.step(np.asarray(a, np.float32))
+        self.steps += 1
+        self.last_info = info
+        return self.observe(), info
+
+    def expert_action(self) -> Action:
+        """MetaWorld's scripted policy on the current state, in our convention."""
+        if self._raw_obs is None:
+            raise RuntimeError("reset() the environment first")
+        return from_metaworld(self.expert.get_action(self._raw_obs), self.action_scale)
+
+    @property
+    def success(self) -> bool:
+        return bool(self.last_info.get("success", 0.0))
+
+    @property
+    def done(self) -> bool:
+        return self.steps >= self.config.max_steps
+
+    # -- state ---------------------------------------------------------------------------
+    def fingertips(self) -> np.ndarray:
+        return np.stack([self.data.site_xpos[s] for s in self._sites]).astype(np.float64)
+
+    def tcp(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[self._hand].reshape(3, 3)
+        T[:3, 3] = self.fingertips().mean(axis=0)
+        return T
+
+    def gripper_opening(self) -> float:
+        """Closure in [0, 1] from the two finger joints (0 open, 1 closed)."""
+        (r_lo, r_hi), (l_lo, l_hi) = self._finger_ranges
+        r = (self.data.qpos[self._fingers[0]] - r_lo) / (r_hi - r_lo)
+        l_ = (l_hi - self.data.qpos[self._fingers[1]]) / (l_hi - l_lo)
+        return float(np.clip((r + l_) / 2, 0.0, 1.0))
+
+    def object_positions(self) -> dict[str, np.ndarray]:
+        return {n: self.data.body(n).xpos.copy() for n in self.spec.objects}
+
+    def observe(self) -> Observation:
+        rgb, depth, labels = self.renderer.render(self.data)
+        info = self.camera_info()
+        tcp, tips = self.tcp(), self.fingertips()
+        q = self.data.qpos[:7].copy()
+        return Observation(
+            t=float(self.data.time), rgb=rgb, depth=depth, K=info.K, T_base_camera=info.T_base_camera,
+            q=q[:6], tcp=tcp, gripper=self.gripper_opening(), h=gripper_points(tcp[:3, 3], tips),
+            labels=labels.astype(np.int32), extras={"sawyer_q": q, "fingertips": tips},
+        )
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
