@@ -9,6 +9,9 @@ from __future__ import annotations
 
 EVAL_SEED_BASE = 1_000_000
 EVAL_SEED_STRIDE = 10_000
+DEV_EVAL_SEED = 99
+"""The evaluation seed for looking at failures and trying changes (`sgdapp eval --seed 99`);
+reported figures use evaluation seed 0 (or the benchmark's), which nothing is tuned on."""
 
 
 def eval_seeds(seed: int, episodes: int) -> list[int]:
