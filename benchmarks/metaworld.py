@@ -1,0 +1,242 @@
+"""The paper's MetaWorld benchmark (Table 1 and its region/camera studies) as resumable cells.
+
+    .venv-mw/bin/python benchmarks/metaworld.py [--experiments main,region,camera]
+        [--tasks push,pick-place,coffee-pull] [--seeds 0] [--episodes 20]
+        [--steps 1500] [--batch 64] [--train-args '--lr 5e-4 --points 256 --threads 1'] [--report-only]
+
+Set up the environment first: `bash scripts/setup_metaworld.sh` (MetaWorld pins mujoco 3.3.0,
+so it lives in `.venv-mw`). Each cell (task, preset, training seed, setting) runs through the
+real command line of that environment: `sgdapp metaworld record` (10 successful scripted demos,
+seeds from 0), `sgdapp train` (unchanged) and `sgdapp metaworld eval` (200-step episodes on
+evaluation seeds disjoint from the demo seeds). Its JSON lands in
+`benchmarks/results/metaworld_cells/` and is skipped on the next run; demos, checkpoints and
+logs stay under `benchmarks/results/work/metaworld/` (not committed). Cells run one at a time:
+CPU training is the bottleneck and two trainings on two cores only slow each other down.
+`--report-only` rebuilds `benchmarks/results/metaworld.{md,json}`.
+
+This script never imports the `metaworld` package itself (its own file name would shadow it);
+only the subprocesses do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper_tables import CAMERA_OFFSETS, Budget, Cell, _locked, _run, machine
+
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+CELLS = RESULTS / "metaworld_cells"
+WORK = RESULTS / "work" / "metaworld"
+VENV_SGDAPP = ROOT.parent / ".venv-mw" / "bin" / "sgdapp"
+
+PAPER_TASKS = ("dial-turn", "disassemble", "coffee-pull", "soccer", "sweep-into", "hand-insert", "pick-place",
+               "push", "shelf-place", "stick-pull", "pick-place-wall")
+REGION_TASKS = ("push", "coffee-pull", "pick-place")
+PAPER_MEANS = {"dp3": 48.7, "sgd": 97.6}
+"""Table 1 of the paper: mean success (%) over the 11 tasks with 10 demos. Per-task figures are
+not reproduced here (we do not have them verified)."""
+
+
+def sgdapp() -> list[str]:
+    """The benchmark environment's CLI (falls back to this interpreter's sgdapp)."""
+    return [str(VENV_SGDAPP)] if VENV_SGDAPP.exists() else [sys.executable, "-m", "sgdapp.app.cli"]
+
+
+@dataclass(frozen=True)
+class MWCell(Cell):
+    @property
+    def path(self) -> Path:
+        return CELLS / f"{self.key}.json"
+
+
+def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scales: list[float]) -> list[MWCell]:
+    cells: list[MWCell] = []
+    for task in tasks:
+        for exp in experiments:
+            for seed in seeds:
+                if exp == "main":
+                    cells += [MWCell(exp, task, p, seed, "k=1") for p in ("sgd", "dp3")]
+                elif exp == "region" and task in REGION_TASKS:
+                    cells += [MWCell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
+                              for k in region_scales if k != 1.0 for p in ("sgd", "dp3")]
+                elif exp == "camera" and task in REGION_TASKS:
+                    cells += [MWCell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
+                              for name, off in CAMERA_OFFSETS.items() for p in ("sgd", "dp3")]
+    return cells
+
+
+def ensure_demos(task: str, budget: Budget) -> Path:
+    data = WORK / "data" / task
+    with _locked(WORK / "locks" / f"data_{task}.lock"):
+        if not (data / "dataset.json").exists() or not (WORK / "data" / f"{task}.done").exists():
+            _run([*sgdapp(), "metaworld", "record", "--task", task, "--out", str(data), "--demos", str(budget.demos)],
+                 WORK / "logs" / f"record_{task}.log")
+            (WORK / "data" / f"{task}.done").write_text("ok\n")
+    return data
+
+
+def train_stats(log: Path) -> dict:
+    """Parameters and the last reported steps/s, read from `sgdapp train`'s progress lines."""
+    text = log.read_text() if log.exists() else ""
+    params = re.findall(r"model: ([0-9.]+)M parameters", text)
+    rates = re.findall(r"([0-9.]+) steps/s", text)
+    return {"params_M": float(params[-1]) if params else None, "steps_per_s": float(rates[-1]) if rates else None}
+
+
+def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float, dict]:
+    extra = "_".join(a.strip("-").replace(".", "p") for a in budget.train_args)
+    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}{'_' + extra if extra else ''}"
+    log = WORK / "logs" / f"train_{ckpt.name}.log"
+    data = ensure_demos(task, budget)
+    with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
+        stamp = ckpt / "train_wall_s.txt"
+        if not stamp.exists():
+            t0 = time.perf_counter()
+            _run([*sgdapp(), "train", str(data), "--out", str(ckpt), "--preset", preset, "--steps", str(budget.steps),
+                  "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto", "--headless",
+                  *budget.train_args], log)
+            stamp.write_text(f"{time.perf_counter() - t0:.1f}\n")
+        return ckpt, float(stamp.read_text()), train_stats(log)
+
+
+def run_cell(cell: MWCell, budget: Budget, episodes: int) -> dict:
+    """Train (or reuse) the checkpoint, evaluate, write the cell's JSON; returns it."""
+    if cell.path.exists():
+        return json.loads(cell.path.read_text())
+    ckpt, train_s, stats = ensure_checkpoint(cell.task, cell.preset, cell.seed, budget)
+    out = WORK / "eval" / f"{cell.key}.json"
+    offset = ",".join(f"{v:g}" for v in cell.camera_offset)
+    _run([*sgdapp(), "metaworld", "eval", "--ckpt", str(ckpt), "--task", cell.task, "--episodes", str(episodes),
+          "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
+          "--demos", str(WORK / "data" / cell.task), "--out", str(out)],
+         WORK / "logs" / f"eval_{cell.key.replace('/', '_')}.log")
+    report = json.loads(out.read_text())
+    result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, **stats,
+              "checkpoint": str(ckpt), "machine": machine(),
+              **{k: report[k] for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high",
+                                        "seeds", "max_steps", "wall_s")}}
+    cell.path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cell.path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(cell.path)
+    return result
+
+
+# --- reporting ---------------------------------------------------------------------------------
+
+def load_cells() -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(CELLS.rglob("*.json"))]
+
+
+def aggregate(results: list[dict]) -> dict:
+    """Mean success over training seeds per (experiment, task, preset, setting)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        c = r["cell"]
+        groups.setdefault((c["experiment"], c["task"], c["preset"], c["setting"]), []).append(r)
+    table: dict[str, list[dict]] = {}
+    for (exp, task, preset, setting), rs in sorted(groups.items()):
+        rates = [r["success_rate"] for r in rs]
+        table.setdefault(exp, []).append({
+            "task": task, "preset": preset, "setting": setting, "seeds": sorted(r["cell"]["seed"] for r in rs),
+            "episodes_per_seed": rs[0]["episodes"], "successes": [r["successes"] for r in rs],
+            "mean_success": sum(rates) / len(rates), "per_seed": rates,
+            "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
+            "train_wall_s": [r["train_wall_s"] for r in rs], "steps_per_s": [r.get("steps_per_s") for r in rs],
+            "params_M": rs[0].get("params_M"), "budget": rs[0]["budget"], "max_steps": rs[0].get("max_steps"),
+        })
+    return table
+
+
+def markdown(table: dict) -> str:
+    lines = ["# MetaWorld (the paper's Table 1 setting) with sgdapp's SGP/SGD", "",
+             f"Machine: {machine()} (shared with another training job: wall times are upper bounds). "
+             "Each cell: 10 successful scripted-expert demos (`metaworld.policies`, demo seeds from 0, "
+             "k = 1, camera `corner2` 128x128), one training run, closed-loop episodes of 200 steps on "
+             "evaluation seeds from 1,000,000 (never a demo seed); success is MetaWorld's `info['success']`; "
+             "95% Wilson intervals.", "",
+             f"Paper (Table 1, 10 demos, mean over 11 tasks, 3000 epochs, 255M-parameter DP3 network): "
+             f"DP3 {PAPER_MEANS['dp3']}%, the method {PAPER_MEANS['sgd']}%.", ""]
+    for exp, rows in table.items():
+        budget = rows[0]["budget"]
+        extra = " ".join(budget.get("train_args", []))
+        params = rows[0].get("params_M")
+        lines += [f"## {exp}", "", f"Budget: {budget['steps']} steps of batch {budget['batch']}"
+                  f"{' (' + extra + ')' if extra else ''}; small network"
+                  f"{f' ({params:.2f}M parameters)' if params else ''}.", "",
+                  "| task | preset | setting | success % | successes | 95% CI | seeds | train min | steps/s |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            ci = "; ".join(f"{100 * lo:.0f}-{100 * hi:.0f}" for lo, hi in r["ci95_per_seed"])
+            succ = ", ".join(f"{k}/{r['episodes_per_seed']}" for k in r["successes"])
+            train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
+            rates = [s for s in r["steps_per_s"] if s]
+            sps = f"{sum(rates) / len(rates):.2f}" if rates else "?"
+            lines.append(f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | {succ} | "
+                         f"{ci} | {r['seeds']} | {train_min:.1f} | {sps} |")
+        lines.append("")
+        if exp == "main":
+            for preset in ("sgd", "dp3"):
+                rs = [r for r in rows if r["preset"] == preset]
+                if rs:
+                    mean = 100 * sum(r["mean_success"] for r in rs) / len(rs)
+                    lines.append(f"- {preset}: mean {mean:.1f}% over {len(rs)} of 11 tasks "
+                                 f"(paper: {PAPER_MEANS[preset]}% over all 11).")
+            lines.append("")
+    return "\n".join(lines)
+
+
+def report() -> None:
+    results = load_cells()
+    if not results:
+        print("no cells yet")
+        return
+    table = aggregate(results)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "metaworld.json").write_text(json.dumps(
+        {"machine": machine(), "paper_means_11_tasks": PAPER_MEANS, "tables": table}, indent=2))
+    (RESULTS / "metaworld.md").write_text(markdown(table))
+    print(markdown(table))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--experiments", default="main")
+    ap.add_argument("--tasks", default="push,pick-place,coffee-pull")
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--train-args", default="--lr 5e-4 --points 256 --threads 1",
+                    help="extra sgdapp train flags (default %(default)r)")
+    ap.add_argument("--region-scales", default="2,4,6")
+    ap.add_argument("--presets", default="sgd,dp3", help="run only these presets' cells")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    if not args.report_only:
+        cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
+                     [float(k) for k in args.region_scales.split(",")])
+        cells = [c for c in cells if c.preset in args.presets.split(",")]
+        todo = [c for c in cells if not c.path.exists()]
+        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run", flush=True)
+        budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
+        for c in todo:  # one at a time (see the module docstring)
+            try:
+                r = run_cell(c, budget, args.episodes)
+                print(f"[done] {c.key}: {r['successes']}/{r['episodes']}", flush=True)
+            except Exception as exc:  # one failed cell does not stop the others
+                print(f"[fail] {c.key}: {exc}", flush=True)
+            report()
+    report()
+
+
+if __name__ == "__main__":
+    main()
