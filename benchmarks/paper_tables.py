@@ -12,9 +12,11 @@
 
 Every cell (task, preset, training seed, setting) is an independent job through the real
 command line (`sgdapp record`, `sgdapp train`, `sgdapp eval`); its JSON lands in
-`benchmarks/results/cells/` as soon as it is done and is skipped when the script runs again,
-so the tables fill over several runs and survive interruptions. Demos and checkpoints are
-cached under `benchmarks/results/work/` (not committed). Cells run in a local process pool, or
+`benchmarks/results/cells/BUDGET/` as soon as it is done and is skipped when the script runs
+again, so the tables fill over several runs and survive interruptions; each training budget
+keeps its own cells and table sections. Demos, checkpoints and evaluation runs are cached
+under `benchmarks/results/work/` (not committed); an evaluation shared by two experiments
+(main's and region's k = 1) runs once. Cells run in a local process pool, or
 on a Ray cluster with `--ray ADDRESS` (Ray must be installed there; nothing else changes).
 `--report-only` rebuilds `benchmarks/results/paper_tables.{json,md}` and the PNG plots from the
 cells already present.
@@ -60,6 +62,12 @@ class Budget:
     demos: int = 10
     train_args: tuple[str, ...] = ()  # extra `sgdapp train` flags, e.g. ("--lr", "5e-4")
 
+    @property
+    def tag(self) -> str:
+        """Names the budget in paths: cells of different budgets never mix or shadow each other."""
+        extra = "_".join(a.strip("-").replace(".", "p") for a in self.train_args)
+        return f"{self.steps}x{self.batch}{'_' + extra if extra else ''}"
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -75,9 +83,8 @@ class Cell:
     def key(self) -> str:
         return f"{self.experiment}/{self.task}_{self.preset}_s{self.seed}_{self.setting.replace(':', '-')}"
 
-    @property
-    def path(self) -> Path:
-        return CELLS / f"{self.key}.json"
+    def path(self, budget: Budget) -> Path:
+        return CELLS / budget.tag / f"{self.key}.json"
 
 
 def plan(experiments: list[str], tasks: list[str], seeds: list[int],
@@ -130,8 +137,7 @@ def ensure_demos(task: str, budget: Budget) -> Path:
 
 
 def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float]:
-    extra = "_".join(a.strip("-").replace(".", "p") for a in budget.train_args)
-    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}{'_' + extra if extra else ''}"
+    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.tag}"
     data = ensure_demos(task, budget)
     with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
         stamp = ckpt / "train_wall_s.txt"
@@ -146,25 +152,30 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
 
 def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     """Train (or reuse) the checkpoint, evaluate, write the cell's JSON; returns it."""
-    if cell.path.exists():
-        return json.loads(cell.path.read_text())
+    path = cell.path(budget)
+    if path.exists():
+        return json.loads(path.read_text())
     import torch
 
     torch.set_num_threads(1)
     ckpt, train_s = ensure_checkpoint(cell.task, cell.preset, cell.seed, budget)
-    out = WORK / "eval" / f"{cell.key}.json"
     offset = ",".join(f"{v:g}" for v in cell.camera_offset)
-    _run([*SGDAPP, "eval", "--ckpt", str(ckpt), "--task", cell.task, "--episodes", str(episodes),
-          "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
-          "--out", str(out), "--json"], WORK / "logs" / f"eval_{cell.key.replace('/', '_')}.log")
+    # Keyed by what is evaluated, not by the cell: main's and region's k = 1 cells share one run.
+    name = f"{cell.task}_k{cell.region_scale:g}_cam{offset}_n{episodes}_s{cell.seed}"
+    out = WORK / "eval" / ckpt.name / f"{name}.json"
+    with _locked(WORK / "locks" / f"eval_{ckpt.name}_{name}.lock"):
+        if not out.exists():
+            _run([*SGDAPP, "eval", "--ckpt", str(ckpt), "--task", cell.task, "--episodes", str(episodes),
+                  "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
+                  "--out", str(out), "--json"], WORK / "logs" / f"eval_{ckpt.name}_{name}.log")
     report = json.loads(out.read_text())
     result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, "checkpoint": str(ckpt),
               "machine": machine(), **{k: report[k] for k in ("task", "episodes", "successes", "success_rate",
                                                                 "ci95_low", "ci95_high", "seeds", "wall_s")}}
-    cell.path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cell.path.with_suffix(".tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(cell.path)
+    tmp.replace(path)
     return result
 
 
@@ -179,15 +190,16 @@ def load_cells() -> list[dict]:
 
 
 def aggregate(results: list[dict]) -> dict:
-    """Mean success over training seeds per (experiment, task, preset, setting)."""
+    """Mean success over training seeds per (budget, experiment, task, preset, setting); the
+    table's keys are "experiment, budget tag"."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
-        c = r["cell"]
-        groups.setdefault((c["experiment"], c["task"], c["preset"], c["setting"]), []).append(r)
+        c, tag = r["cell"], Budget(**{**r["budget"], "train_args": tuple(r["budget"]["train_args"])}).tag
+        groups.setdefault((c["experiment"], tag, c["task"], c["preset"], c["setting"]), []).append(r)
     table = {}
-    for (exp, task, preset, setting), rs in sorted(groups.items()):
+    for (exp, tag, task, preset, setting), rs in sorted(groups.items()):
         rates = [r["success_rate"] for r in rs]
-        table.setdefault(exp, []).append({
+        table.setdefault(f"{exp}, {tag}", []).append({
             "task": task, "preset": preset, "setting": setting, "seeds": sorted(r["cell"]["seed"] for r in rs),
             "episodes_per_seed": rs[0]["episodes"], "mean_success": sum(rates) / len(rates),
             "per_seed": rates, "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
@@ -238,7 +250,7 @@ def plots(table: dict) -> list[Path]:
         ax.set_ylim(0, 100)
         ax.set_title(exp)
         fig.tight_layout()
-        path = RESULTS / f"paper_{exp}.png"
+        path = RESULTS / f"paper_{exp.replace(', ', '_')}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
@@ -306,9 +318,10 @@ def main() -> None:
     if not args.report_only:
         cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
                      [float(k) for k in args.region_scales.split(",")])
-        todo = [c for c in cells if not c.path.exists()]
-        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run", flush=True)
         budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
+        todo = [c for c in cells if not c.path(budget).exists()]
+        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run "
+              f"(budget {budget.tag})", flush=True)
         if args.ray:
             run_ray(todo, budget, args.episodes, args.ray)
         else:
