@@ -9,6 +9,7 @@ leaves this module.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from sgdapp.drivers.ur5e_model import (
     TCP_SITE,
     robot_mjcf,
 )
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,14 @@ class UR5eKinematics:
         self._finger_idx = [self.model.joints[self.model.getJointId(n)].idx_q for n in FINGER_JOINTS]
         self.lower = JOINT_LOWER.copy()
         self.upper = JOINT_UPPER.copy()
+        # IK runs every 2 ms servo cycle. It has its own pinocchio data (so FK calls cannot touch
+        # what it caches), a scratch configuration (fingers at 0) and the damping term made once.
+        self._ik_data = self.model.createData()
+        self._ik_full = self._full_q(np.zeros(6))
+        self._ik_damping = config.damping**2 * np.eye(6)
+        self._ik_at: bytes | None = None  # the q whose TCP pose and Jacobians are in _ik_data
+        self._ik_pose: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.eye(3))
+        self._ik_last: tuple[bytes, bytes, np.ndarray] | None = None  # (target, seed, answer)
 
     def _full_q(self, q: np.ndarray, finger_travel: float = 0.0) -> np.ndarray:
         full = np.zeros(self.model.nq)
@@ -94,11 +105,17 @@ class UR5eKinematics:
         """
         target = np.asarray(target, dtype=float)
         q_seed = np.asarray(q_seed, dtype=float)
-        if target.shape != (4, 4) or not np.all(np.isfinite(target)):
+        if target.shape != (4, 4) or not np.isfinite(target).all():
             raise UnreachableTargetError(f"IK target is not a finite 4x4 pose: {target!r}")
-        if q_seed.shape != (6,) or not np.all(np.isfinite(q_seed)):
+        if q_seed.shape != (6,) or not np.isfinite(q_seed).all():
             raise UnreachableTargetError("IK seed is not a finite 6-vector")
-        goal = pin.SE3(target[:3, :3], target[:3, 3])
+        # A servo loop holding still asks again for the pose it just got, from that answer: the
+        # answer is the same (the solve is a deterministic function of target and seed).
+        key_target, key_seed = target.tobytes(), q_seed.tobytes()
+        last = self._ik_last
+        if last is not None and last[0] == key_target and last[1] == key_seed:
+            return last[2].copy()
+        goal = (target[:3, 3], target[:3, :3])
         q, converged = self._solve(goal, q_seed)
         if not converged:
             # A second start from a reflected wrist sometimes escapes a local minimum; keep the
@@ -112,29 +129,61 @@ class UR5eKinematics:
                 p = target[:3, 3]
                 raise UnreachableTargetError(f"no IK solution for TCP target at {np.round(p, 4).tolist()}")
             q = min(candidates, key=lambda c: float(np.linalg.norm(c - q_seed)))
+        self._ik_last = (key_target, q.tobytes(), q.copy())
         return q
 
-    def _solve(self, goal: pin.SE3, q0: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _solve(self, goal: tuple[np.ndarray, np.ndarray], q0: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Damped least squares from `q0` towards `goal` (position, rotation matrix).
+
+        Called once per servo cycle with the previous cycle's solution as the seed, so it
+        usually ends after one or two iterations, and the Python around each pinocchio call is
+        the cost: each iteration makes one kinematics pass (`computeJointJacobians` places the
+        joints, then only the TCP frame is placed), none at all for the seed when it is the q
+        the last pass was made at, and the Jacobian only when a step is taken. The arithmetic
+        is that of a `framesForwardKinematics` + `computeJointJacobians` + `getFrameJacobian`
+        + `np.linalg.solve` iteration, operation for operation.
+        """
         cfg = self.config
-        q = np.clip(q0.copy(), self.lower, self.upper)
-        lam2 = cfg.damping**2
+        model, data, tcp, full = self.model, self._ik_data, self._tcp, self._ik_full
+        lower, upper, damping = self.lower, self.upper, self._ik_damping
+        goal_p, goal_R = goal
+        pos_tol, rot_tol, max_step = cfg.position_tolerance, cfg.rotation_tolerance, cfg.max_step
+        q = np.minimum(np.maximum(q0, lower), upper)
         for _ in range(cfg.max_iterations):
-            full = self._full_q(q)
-            pin.framesForwardKinematics(self.model, self.data, full)
-            current = self.data.oMf[self._tcp]
-            err_pos = goal.translation - current.translation
-            err_rot = current.rotation @ pin.log3(current.rotation.T @ goal.rotation)
-            if np.linalg.norm(err_pos) < cfg.position_tolerance and np.linalg.norm(err_rot) < cfg.rotation_tolerance:
+            key = q.tobytes()
+            if key != self._ik_at:
+                full[:6] = q
+                pin.computeJointJacobians(model, data, full)  # joint placements and Jacobians
+                current = pin.updateFramePlacement(model, data, tcp)
+                self._ik_pose = (current.translation, current.rotation)
+                self._ik_at = key
+            p, R = self._ik_pose
+            err_pos = goal_p - p
+            err_rot = R @ pin.log3(R.T @ goal_R)
+            if math.sqrt(err_pos.dot(err_pos)) < pos_tol and math.sqrt(err_rot.dot(err_rot)) < rot_tol:
                 return q, True
-            pin.computeJointJacobians(self.model, self.data, full)
-            J = pin.getFrameJacobian(self.model, self.data, self._tcp, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:, :6]
-            err = np.concatenate([err_pos, err_rot])
-            dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), err)
-            step = np.max(np.abs(dq))
-            if step > cfg.max_step:
-                dq *= cfg.max_step / step
-            q = np.clip(q + dq, self.lower, self.upper)
+            J = pin.getFrameJacobian(model, data, tcp, _LWA)[:, :6]
+            dq = J.T @ _linear_solve(J @ J.T + damping, np.concatenate((err_pos, err_rot)))
+            step = max(map(abs, dq.tolist()))
+            if step > max_step:
+                dq *= max_step / step
+            q = np.minimum(np.maximum(q + dq, lower), upper)
         return q, False
+
+
+_SOLVE1 = getattr(getattr(np.linalg, "_umath_linalg", None), "solve1", None)
+
+
+def _linear_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`np.linalg.solve(A, b)` for a float64 matrix and vector, bit for bit, without the ~5 us
+    of checks and error-state set-up around its LAPACK call (the servo IK solves a 6x6 system
+    in most 2 ms cycles). Anything but a finite answer goes through `np.linalg.solve` itself,
+    so a singular matrix raises `LinAlgError` exactly as before."""
+    if _SOLVE1 is not None:
+        x = _SOLVE1(A, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.solve(A, b)
 
 
 def tool_down_pose(position: np.ndarray, yaw: float = 0.0) -> np.ndarray:

@@ -19,6 +19,8 @@ from ruckig import InputParameter, OutputParameter, Result, Ruckig
 from sgdapp.drivers.interfaces import Action, Robot, RobotError, RobotState
 from sgdapp.drivers.transforms import yaw_rotation
 
+_HOMOGENEOUS_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
 
 @dataclass(frozen=True)
 class WorkspaceBox:
@@ -84,6 +86,9 @@ class MotionStreamer:
         self._out = OutputParameter(4)
         v, a, j = config.limits.vectors()
         self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk = v, a, j
+        # The box as floats: `step` runs every 2 ms cycle and clamps three scalars.
+        self._lo = tuple(float(x) for x in config.box.lo)
+        self._hi = tuple(float(x) for x in config.box.hi)
         self.reset(tcp)
 
     def reset(self, tcp: np.ndarray) -> None:
@@ -95,14 +100,17 @@ class MotionStreamer:
         self._R0 = yaw_rotation(-yaw) @ T[:3, :3]  # orientation with the yaw taken out
         p = self.config.box.clamp(T[:3, 3])
         self._pos = np.array([*p, yaw])
-        self._vel = np.zeros(4)
-        self._acc = np.zeros(4)
+        self._vel = [0.0] * 4  # Ruckig's lists; arrays only when asked for
+        self._acc = [0.0] * 4
+        self._pose_yaw = math.nan  # `pose` caches its rotation for the last yaw
+        self._pose_R = np.eye(3)
         self._target = self._pos.copy()
         self._inp.current_position = self._pos.tolist()
         self._inp.current_velocity = [0.0] * 4
         self._inp.current_acceleration = [0.0] * 4
         self._inp.target_position = self._target.tolist()
         self._finished = True
+        self._fit_first = False  # the last plan's first trajectory was checked and fit the box
 
     # -- targets -------------------------------------------------------------------------------
 
@@ -127,11 +135,11 @@ class MotionStreamer:
 
     @property
     def velocity(self) -> np.ndarray:
-        return self._vel.copy()
+        return np.array(self._vel, dtype=np.float64)
 
     @property
     def acceleration(self) -> np.ndarray:
-        return self._acc.copy()
+        return np.array(self._acc, dtype=np.float64)
 
     @property
     def finished(self) -> bool:
@@ -143,30 +151,38 @@ class MotionStreamer:
         """Advance one control cycle; returns the TCP servo target (4x4)."""
         if not self._finished:
             self._plan()
-            self._out.pass_to_input(self._inp)
-            self._pos = np.array(self._out.new_position)
-            self._vel = np.array(self._out.new_velocity)
-            self._acc = np.array(self._out.new_acceleration)
-            # Numerical guard only: planning keeps the trajectory inside the box.
-            self._pos[:3] = self.config.box.clamp(self._pos[:3])
+            out = self._out
+            out.pass_to_input(self._inp)
+            x, y, z, yaw = out.new_position
+            self._vel = out.new_velocity
+            self._acc = out.new_acceleration
+            # Numerical guard only: planning keeps the trajectory inside the box. (min/max on
+            # floats is np.clip without its per-call overhead: the same values, NaN included.)
+            lo, hi = self._lo, self._hi
+            self._pos = np.array([min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1]),
+                                  min(max(z, lo[2]), hi[2]), yaw])
         return self.pose()
 
     def _plan(self) -> None:
-        box = self.config.box
-        lo, hi = np.asarray(box.lo), np.asarray(box.hi)
+        lo, hi = self._lo, self._hi
         goal = self._target.copy()
         for it in range(max(1, self.config.box_iterations)):
             result, used = self._update(goal)
-            if it == 0 and not np.array_equal(used, goal):
+            if it == 0 and used is not goal and not np.array_equal(used, goal):
                 # Keep the nudged goal from now on: alternating between the two replans every cycle.
                 self._target = used.copy()
             goal = used
+            if it == 0 and self._fit_first and not self._out.new_calculation:
+                break  # Ruckig kept last cycle's trajectory, which was checked and fits
             ext = self._out.trajectory.position_extrema
-            over = np.array([max(0.0, ext[i].max - hi[i]) for i in range(3)])
-            under = np.array([max(0.0, lo[i] - ext[i].min) for i in range(3)])
-            if not (np.any(over > 1e-9) or np.any(under > 1e-9)):
+            over = [max(0.0, ext[i].max - hi[i]) for i in range(3)]
+            under = [max(0.0, lo[i] - ext[i].min) for i in range(3)]
+            fits = max(over) <= 1e-9 and max(under) <= 1e-9
+            if it == 0:
+                self._fit_first = fits
+            if fits:
                 break
-            goal[:3] = np.clip(goal[:3] - over + under, lo, hi)
+            goal[:3] = np.clip(goal[:3] - np.array(over) + np.array(under), lo, hi)
         self._finished = result == Result.Finished and np.allclose(goal, self._target)
 
     def _update(self, goal: np.ndarray) -> tuple[Result, np.ndarray]:
@@ -177,8 +193,8 @@ class MotionStreamer:
         the current position steps off that case and stays inside the box (both are in it).
         """
         for k in range(4):
-            nudge = 0.0 if k == 0 else 1e-6 * 10 ** (k - 1)
-            trial = goal - nudge * np.sign(goal - self._pos)
+            # k = 0 is the goal itself (the common case, every cycle); then ever larger nudges.
+            trial = goal if k == 0 else goal - 1e-6 * 10 ** (k - 1) * np.sign(goal - self._pos)
             self._inp.target_position = trial.tolist()
             try:
                 result = self._otg.update(self._inp, self._out)
@@ -191,9 +207,16 @@ class MotionStreamer:
         raise RobotError(f"Ruckig failed for target {goal.tolist()}: {last}")
 
     def pose(self) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, :3] = yaw_rotation(self._pos[3]) @ self._R0
+        """The stream's TCP pose (a new 4x4). The rotation is recomputed only when the yaw moved:
+        most cycles translate only."""
+        yaw = self._pos[3]
+        if yaw != self._pose_yaw:
+            self._pose_R = yaw_rotation(yaw) @ self._R0
+            self._pose_yaw = yaw
+        T = np.empty((4, 4))
+        T[:3, :3] = self._pose_R
         T[:3, 3] = self._pos[:3]
+        T[3] = _HOMOGENEOUS_ROW
         return T
 
 

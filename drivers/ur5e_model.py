@@ -260,4 +260,6 @@ def gripper_to_finger(position: float) -> float:
 
 
 def finger_to_gripper(travel: float) -> float:
-    return float(np.clip(travel / FINGER_TRAVEL, 0.0, 1.0))
+    """One finger's joint travel (m) to the gripper opening in [0, 1]. Read every servo cycle:
+    min/max on a float is np.clip without its dispatch cost (the same value, NaN included)."""
+    return float(min(max(travel / FINGER_TRAVEL, 0.0), 1.0))

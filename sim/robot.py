@@ -33,6 +33,7 @@ from sgdapp.sim.camera import CameraConfig, RGBDLRenderer
 # UR5e "home" for tabletop work: the tool points down above the table's near half.
 HOME_Q = np.array([2.8408, -1.6867, 1.9446, -1.8287, -1.5708, -0.3007])  # TCP (0.45, 0, 0.25)
 GRIPPER_SPEED = 0.12  # m/s per finger at speed 1.0 (about 0.35 s from open to closed)
+_HOMOGENEOUS_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 @dataclass
@@ -57,6 +58,32 @@ class _Ids:
             tips=(model.site(FINGERTIP_SITES[0]).id, model.site(FINGERTIP_SITES[1]).id),
         )
 
+    def fast(self) -> _FastIds:
+        return _FastIds(qpos=_as_index(self.qpos), qvel=_as_index(self.qvel), act=_as_index(self.act),
+                        finger_qpos=tuple(int(i) for i in self.finger_qpos), finger_act=_as_index(self.finger_act),
+                        tips=np.array(self.tips))
+
+
+@dataclass(frozen=True)
+class _FastIds:
+    """The same indices as `_Ids`, as slices where they are consecutive: the servo loop reads and
+    writes them every 2 ms cycle, and a slice is a view where an index array is a gather."""
+
+    qpos: slice | np.ndarray
+    qvel: slice | np.ndarray
+    act: slice | np.ndarray
+    finger_qpos: tuple[int, ...]
+    finger_act: slice | np.ndarray
+    tips: np.ndarray
+
+
+def _as_index(idx: np.ndarray) -> slice | np.ndarray:
+    """A slice selecting the same elements as `idx` when they are consecutive, else `idx`."""
+    idx = np.asarray(idx, dtype=int)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
 
 class SimRobot:
     """`drivers.interfaces.Robot` on a MuJoCo model that contains the UR5e description."""
@@ -68,6 +95,12 @@ class SimRobot:
         self.realtime = realtime
         self.kin = kinematics or UR5eKinematics()
         self.ids = _Ids.of(model)
+        self._fast = self.ids.fast()
+        # Views into MjData (its buffers never move) read every servo cycle by `state`.
+        self._tcp_xmat = data.site_xmat[self.ids.tcp].reshape(3, 3)
+        self._tcp_xpos = data.site_xpos[self.ids.tcp]
+        self._dq_max = JOINT_VEL_MAX * self.period  # per-cycle joint step limit
+        self._dq_min = -self._dq_max
         self._q_cmd = data.qpos[self.ids.qpos].copy()
         self._q_goal = self._q_cmd.copy()
         self._finger_goal = 0.0
@@ -84,18 +117,21 @@ class SimRobot:
 
     # --- state ----------------------------------------------------------------------
     def state(self) -> RobotState:
-        d, ids = self.data, self.ids
-        tcp = np.eye(4)
-        tcp[:3, :3] = d.site_xmat[ids.tcp].reshape(3, 3)
-        tcp[:3, 3] = d.site_xpos[ids.tcp]
-        travel = float(np.mean(d.qpos[ids.finger_qpos]))
+        # Read every servo cycle (`sync`): slices and one gather instead of per-field fancy indexing.
+        d, ids = self.data, self._fast
+        tcp = np.empty((4, 4))
+        tcp[:3, :3] = self._tcp_xmat
+        tcp[:3, 3] = self._tcp_xpos
+        tcp[3] = _HOMOGENEOUS_ROW
+        qpos = d.qpos
+        travel = sum(float(qpos[i]) for i in ids.finger_qpos) / len(ids.finger_qpos)
         return RobotState(
             t=float(d.time),
-            q=d.qpos[ids.qpos].copy(),
+            q=qpos[ids.qpos].copy(),
             qd=d.qvel[ids.qvel].copy(),
             tcp=tcp,
             gripper=finger_to_gripper(travel),
-            fingertips=np.stack([d.site_xpos[ids.tips[0]], d.site_xpos[ids.tips[1]]]).copy(),
+            fingertips=d.site_xpos[ids.tips],
         )
 
     @property
@@ -121,11 +157,11 @@ class SimRobot:
 
     def servo_joints(self, q: np.ndarray) -> None:
         q = np.asarray(q, dtype=float)
-        if q.shape != (6,) or not np.all(np.isfinite(q)):
+        # Every servo cycle: one test passes a finite target within the limits (NaN fails it).
+        if q.shape != (6,) or not ((q >= JOINT_LOWER) & (q <= JOINT_UPPER)).all():
             self.stop()
-            raise RobotError(f"joint target is not a finite 6-vector: {q!r}")
-        if np.any(q < JOINT_LOWER) or np.any(q > JOINT_UPPER):
-            self.stop()
+            if q.shape != (6,) or not np.isfinite(q).all():
+                raise RobotError(f"joint target is not a finite 6-vector: {q!r}")
             raise RobotError(f"joint target outside the limits: {np.round(q, 4).tolist()}")
         self._stopped = False
         self._q_goal = q
@@ -152,16 +188,27 @@ class SimRobot:
 
     # --- time -----------------------------------------------------------------------
     def step_physics(self) -> None:
-        """One control cycle: rate-limit the commands, apply them, advance the physics."""
+        """One control cycle: rate-limit the commands, apply them, advance the physics.
+
+        Runs 500 times per simulated second: in-place `np.maximum`/`np.minimum` and `min(max(...))`
+        are `np.clip` without its Python-level dispatch and temporaries (the same values, NaN
+        included).
+        """
         dt = self.period
-        dq = np.clip(self._q_goal - self._q_cmd, -JOINT_VEL_MAX * dt, JOINT_VEL_MAX * dt)
-        self._q_cmd = self._q_cmd + dq
-        lead = self._lead * (dq / dt)
-        df = np.clip(self._finger_goal - self._finger_cmd, -self._finger_rate * dt, self._finger_rate * dt)
-        self._finger_cmd = float(np.clip(self._finger_cmd + df, 0.0, FINGER_TRAVEL))
-        d = self.data
-        d.ctrl[self.ids.act] = np.clip(self._q_cmd + lead, JOINT_LOWER, JOINT_UPPER)
-        d.ctrl[self.ids.finger_act] = self._finger_cmd
+        dq = self._q_goal - self._q_cmd
+        np.minimum(np.maximum(dq, self._dq_min, out=dq), self._dq_max, out=dq)
+        self._q_cmd += dq  # its own array: __init__, reset_to() and stop() make copies
+        lead = dq / dt
+        lead *= self._lead
+        rate = self._finger_rate * dt
+        df = min(max(self._finger_goal - self._finger_cmd, -rate), rate)
+        self._finger_cmd = float(min(max(self._finger_cmd + df, 0.0), FINGER_TRAVEL))
+        ctrl = lead
+        ctrl += self._q_cmd
+        np.minimum(np.maximum(ctrl, JOINT_LOWER, out=ctrl), JOINT_UPPER, out=ctrl)
+        d, ids = self.data, self._fast
+        d.ctrl[ids.act] = ctrl
+        d.ctrl[ids.finger_act] = self._finger_cmd
         mujoco.mj_step(self.model, d)
 
     def sync(self) -> RobotState:
