@@ -91,6 +91,14 @@ def train_stats(log: Path) -> dict:
     return {"params_M": float(params[-1]) if params else None, "steps_per_s": float(rates[-1]) if rates else None}
 
 
+def n_labels(task: str) -> int:
+    """Object categories of a task (bodies and goal markers), passed to `sgdapp train --objects` so a
+    marker hidden in the first demo's frames cannot shrink the label space."""
+    from sgdapp.sim.metaworld import TASKS  # the adapter module; it imports MetaWorld only when used
+
+    return TASKS[task].n_labels
+
+
 def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float, dict]:
     extra = "_".join(a.strip("-").replace(".", "p") for a in budget.train_args)
     ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}{'_' + extra if extra else ''}"
@@ -102,7 +110,7 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
             t0 = time.perf_counter()
             _run([*sgdapp(), "train", str(data), "--out", str(ckpt), "--preset", preset, "--steps", str(budget.steps),
                   "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto", "--headless",
-                  *budget.train_args], log)
+                  "--objects", str(n_labels(task)), *budget.train_args], log)
             stamp.write_text(f"{time.perf_counter() - t0:.1f}\n")
         return ckpt, float(stamp.read_text()), train_stats(log)
 

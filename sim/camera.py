@@ -142,9 +142,8 @@ class RGBDLRenderer:
     camera: CameraConfig
     label_of_geom: np.ndarray  # (ngeom + 1,) int32, the last entry for "no geom"
     camera_id: int = 0
-    hide_sites: bool = False  # MetaWorld draws goal markers as sites; a real camera never sees them
+    label_of_site: np.ndarray | None = None  # (nsite,) labels of rendered sites (MetaWorld's goal markers)
     _renderer: object = field(init=False, repr=False)
-    _option: object = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         import mujoco
@@ -158,13 +157,11 @@ class RGBDLRenderer:
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
-        if self.hide_sites:
-            self._option = mujoco.MjvOption()
-            self._option.sitegroup[:] = 0
+        self._site_type = int(mujoco.mjtObj.mjOBJ_SITE)
 
     def render(self, data, want_rgb: bool = True, want_depth: bool = True, want_labels: bool = True):
         r = self._renderer
-        r.update_scene(data, camera=self.camera_id, scene_option=self._option)
+        r.update_scene(data, camera=self.camera_id)
         rgb = depth = labels = None
         if want_rgb:
             rgb = r.render().copy()
@@ -179,6 +176,9 @@ class RGBDLRenderer:
             r.disable_segmentation_rendering()
             ids = np.where(seg[..., 1] == self._geom_type, seg[..., 0], -1)
             labels = self.label_of_geom[ids]  # -1 (background) indexes the last entry
+            if self.label_of_site is not None:
+                sites = seg[..., 1] == self._site_type
+                labels[sites] = self.label_of_site[seg[..., 0][sites]]
         return rgb, depth, labels
 
     def close(self) -> None:

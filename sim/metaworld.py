@@ -5,11 +5,12 @@ A `MetaWorldEnv` wraps one goal-observable MetaWorld task and speaks `drivers.in
 * **Camera**: `corner2` rendered by our own `RGBDLRenderer` (colour, depth in metres along the
   optical axis, 0 where nothing is hit, and a label image), 128x128 by default as in DP3. K
   follows from the model's vertical field of view; `T_base_camera` is the OpenCV optical frame
-  in the MetaWorld world frame, which is our "base" here. Goal markers (sites) are hidden.
+  in the MetaWorld world frame, which is our "base" here. Sites are drawn, as MetaWorld does.
 * **Labels**: the task's object bodies (and their subtrees) get 1..N in the order of
-  `TASKS[name].objects`; every geom under the Sawyer's `base` body gets `ROBOT_LABEL`; the
-  table, walls and floor are 0. Fixtures the task acts *on* (the shelf, the coffee machine, the
-  goal, the wall) count as task objects because the motion depends on where they are.
+  `TASKS[name].objects`, then its goal-marker sites; every geom and site under the Sawyer's
+  `base` body gets `ROBOT_LABEL`; the table, walls and floor are 0. Fixtures the task acts
+  *on* (the shelf, the coffee machine, the soccer goal, the wall) and the goal marker of a
+  randomised goal count as task objects because the motion depends on where they are.
 * **h**: TCP (MetaWorld's `tcp_center`, the mid-point of the finger sites) then the right and
   left finger sites: three points, like the stand-in's.
 * **Action**: ours is delta xyz in metres plus gripper 0 open .. 1 closed; MetaWorld's is
@@ -44,23 +45,43 @@ EPISODE_STEPS = 200
 class TaskSpec:
     env_name: str  # MetaWorld's name, without "-goal-observable"
     objects: tuple[str, ...]  # labelled bodies, label 1..N in this order
+    goal_sites: tuple[str, ...] = ()  # goal markers (sites) labelled after the bodies
+
+    @property
+    def n_labels(self) -> int:
+        return len(self.objects) + len(self.goal_sites)
 
 
 TASKS: dict[str, TaskSpec] = {
     "dial-turn": TaskSpec("dial-turn-v3", ("dial",)),
     "disassemble": TaskSpec("disassemble-v3", ("RoundNut", "peg")),
-    "coffee-pull": TaskSpec("coffee-pull-v3", ("obj", "coffee_machine")),
+    "coffee-pull": TaskSpec("coffee-pull-v3", ("obj", "coffee_machine"), ("mug_goal",)),
     "soccer": TaskSpec("soccer-v3", ("soccer_ball", "goal_whole")),
-    "sweep-into": TaskSpec("sweep-into-v3", ("obj",)),
-    "hand-insert": TaskSpec("hand-insert-v3", ("obj",)),
-    "pick-place": TaskSpec("pick-place-v3", ("obj",)),
-    "push": TaskSpec("push-v3", ("obj",)),
+    "sweep-into": TaskSpec("sweep-into-v3", ("obj",), ("goal",)),
+    "hand-insert": TaskSpec("hand-insert-v3", ("obj",), ("goal",)),
+    "pick-place": TaskSpec("pick-place-v3", ("obj",), ("goal",)),
+    "push": TaskSpec("push-v3", ("obj",), ("goal",)),
     "shelf-place": TaskSpec("shelf-place-v3", ("obj", "shelf")),
-    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object")),
-    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall")),
+    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object"), ("goal",)),
+    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall"), ("goal",)),
 }
-"""The paper's 11 MetaWorld tasks by our names. Goals that are only sites (push, pick-place,
-sweep-into's hole, hand-insert's box is a geom of the table) are not visible to any camera."""
+"""The paper's 11 MetaWorld tasks by our names. MetaWorld draws a task's goal as a small
+opaque site (a 2 cm sphere); it is rendered, as in DP3's point clouds, and labelled as a task
+object where no labelled body already fixes the goal (the shelf, the soccer goal, the dial)."""
+
+
+def site_labels(model, spec: TaskSpec) -> np.ndarray:
+    """Per-site labels: goal sites after the bodies, the robot's own markers ROBOT_LABEL, else 0."""
+    from sgdapp.sim.scene import subtree_bodies
+
+    robot = subtree_bodies(model, model.body("base").id)
+    lut = np.zeros(model.nsite, np.int32)
+    for s in range(model.nsite):
+        if int(model.site_bodyid[s]) in robot:
+            lut[s] = ROBOT_LABEL
+    for j, name in enumerate(spec.goal_sites, start=len(spec.objects) + 1):
+        lut[model.site(name).id] = j
+    return lut
 
 
 @dataclass(frozen=True)
@@ -148,7 +169,8 @@ class MetaWorldEnv:
         cam = CameraConfig(width=self.config.width, height=self.config.height,
                            fovy_deg=float(self.model.cam_fovy[self.camera_id]), far=far, name=self.config.camera)
         self.label_of_geom = geom_labels(self.model, list(self.spec.objects))
-        self.renderer = RGBDLRenderer(self.model, cam, self.label_of_geom, self.camera_id, hide_sites=True)
+        self.renderer = RGBDLRenderer(self.model, cam, self.label_of_geom, self.camera_id,
+                                      label_of_site=site_labels(self.model, self.spec))
         self._camera_config = cam
         self._sites = [self.model.site(n).id for n in ("rightEndEffector", "leftEndEffector")]
         self._fingers = [self.model.joint(n).qposadr[0] for n in ("r_close", "l_close")]
@@ -240,7 +262,9 @@ class MetaWorldEnv:
         return float(np.clip((r + l_) / 2, 0.0, 1.0))
 
     def object_positions(self) -> dict[str, np.ndarray]:
-        return {n: self.data.body(n).xpos.copy() for n in self.spec.objects}
+        """World positions of the labelled bodies and goal sites, by name."""
+        out = {n: self.data.body(n).xpos.copy() for n in self.spec.objects}
+        return out | {n: self.data.site(n).xpos.copy() for n in self.spec.goal_sites}
 
     def observe(self) -> Observation:
         rgb, depth, labels = self.renderer.render(self.data)

@@ -57,11 +57,17 @@ def test_object_points_land_on_the_objects(task):
             assert len(mine) >= 5, f"{name} not visible ({len(mine)} px; the puck is ~8 px at 128x128)"
             geoms = geoms_of(env, subtree_bodies(env.model, env.model.body(name).id))
             assert np.percentile(distance_to_geoms(env, mine, geoms), 95) < 0.005
+        for label, name in enumerate(TASKS[task].goal_sites, start=len(TASKS[task].objects) + 1):
+            mine = pts[lab == label]
+            assert len(mine) >= 1, f"goal marker {name} not visible"
+            site = env.model.site(name).id
+            d = np.linalg.norm(mine - env.data.site_xpos[site], axis=1) - env.model.site_size[site][0]
+            assert d.max() < 0.003  # on the marker sphere, from MuJoCo's own site pose
         robot = pts[lab == ROBOT_LABEL]
         assert len(robot) > 50
         robot_geoms = geoms_of(env, subtree_bodies(env.model, env.model.body("base").id))
         assert np.percentile(distance_to_geoms(env, robot, robot_geoms), 95) < 0.01
-        assert set(np.unique(obs.labels)) <= {0, ROBOT_LABEL, *range(1, len(TASKS[task].objects) + 1)}
+        assert set(np.unique(obs.labels)) <= {0, ROBOT_LABEL, *range(1, TASKS[task].n_labels + 1)}
     finally:
         env.close()
 
