@@ -172,16 +172,20 @@ def markdown(table: dict) -> str:
              "evaluation seeds from 1,000,000 (never a demo seed); success is MetaWorld's `info['success']`; "
              "95% Wilson intervals.", "",
              f"Paper (Table 1, 10 demos, mean over 11 tasks, 3000 epochs, 255M-parameter DP3 network): "
-             f"DP3 {PAPER_MEANS['dp3']}%, the method {PAPER_MEANS['sgd']}%.", ""]
+             f"DP3 {PAPER_MEANS['dp3']}%, the method {PAPER_MEANS['sgd']}%.", "",
+             "Not the paper's setting: a 3.6M-parameter network instead of 255M, minutes of CPU training instead "
+             "of 3000 epochs, 256 points per cloud, one training seed. Labels are MetaWorld's segmentation render "
+             "(task bodies and the goal marker; robot and scene are background). Both presets keep sgdapp's "
+             "+-1 m crop, so floor points under the table stay in the cloud (DP3 crops them away); at 128x128 the "
+             "puck covers ~6 pixels and the goal marker 1-4.", ""]
     for exp, rows in table.items():
-        budget = rows[0]["budget"]
-        extra = " ".join(budget.get("train_args", []))
         params = rows[0].get("params_M")
-        lines += [f"## {exp}", "", f"Budget: {budget['steps']} steps of batch {budget['batch']}"
-                  f"{' (' + extra + ')' if extra else ''}; small network"
-                  f"{f' ({params:.2f}M parameters)' if params else ''}.", "",
-                  "| task | preset | setting | success % | successes | 95% CI | seeds | train min | steps/s |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        extras = sorted({" ".join(r["budget"].get("train_args", [])) for r in rows})
+        flags = "; ".join(f"`{e}`" for e in extras if e) or "none"
+        lines += [f"## {exp}", "", f"Small network{f' ({params:.2f}M parameters)' if params else ''}; "
+                  f"`sgdapp train` flags besides steps and batch: {flags}. Training steps and batch are per row.", "",
+                  "| task | preset | setting | success % | successes | 95% CI | seeds | steps x batch | train min "
+                  "| steps/s |", "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             ci = "; ".join(f"{100 * lo:.0f}-{100 * hi:.0f}" for lo, hi in r["ci95_per_seed"])
             succ = ", ".join(f"{k}/{r['episodes_per_seed']}" for k in r["successes"])
@@ -189,7 +193,8 @@ def markdown(table: dict) -> str:
             rates = [s for s in r["steps_per_s"] if s]
             sps = f"{sum(rates) / len(rates):.2f}" if rates else "?"
             lines.append(f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | {succ} | "
-                         f"{ci} | {r['seeds']} | {train_min:.1f} | {sps} |")
+                         f"{ci} | {r['seeds']} | {r['budget']['steps']} x {r['budget']['batch']} | {train_min:.1f} "
+                         f"| {sps} |")
         lines.append("")
         if exp == "main":
             for preset in ("sgd", "dp3"):
