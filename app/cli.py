@@ -31,6 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sgdapp.sim.camera import ensure_gl_backend
+
+    # MuJoCo picks its OpenGL platform when it is first imported, which any command may do
+    # early (`sim check` imports the experts first): choose the headless backend before all.
+    ensure_gl_backend()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -211,7 +211,10 @@ def run_cli(*args, env=None):
 
 
 def test_cli_sim_check_prints_the_json_keys():
-    r = run_cli("sim", "check", "--task", "push", "--episodes", "2", "--seed", "40", "--json")
+    # MUJOCO_GL unset, as in a user's shell: the CLI must choose a headless backend itself
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    r = subprocess.run([sys.executable, "-m", "sgdapp.app.cli", "sim", "check", "--task", "push", "--episodes", "2",
+                        "--seed", "40", "--json"], capture_output=True, text=True, env=env, timeout=240)
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
     assert {"task", "episodes", "successes", "success_rate", "mean_steps", "step_ms", "render_ms"} <= set(report)
