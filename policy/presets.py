@@ -23,7 +23,9 @@ METHOD_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "small": {
         "model": {"encoder_dims": (64, 128, 256), "down_dims": (128, 256), "kernel_size": 3},
-        "sgp": {"n_points": 512},
+        # 256 points: half the point encoder's cost of 512, and enough for a tabletop scene of
+        # two objects (pick-place, 3000 steps: 95% at k = 1, 85% at k = 4; see the README).
+        "sgp": {"n_points": 256},
     },
     "paper": {
         "model": {"encoder_dims": (64, 128, 256), "down_dims": (512, 1024, 2048), "kernel_size": 5},

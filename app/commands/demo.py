@@ -66,8 +66,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     trained = out / "checkpoint.done"  # written only after the train stage finished
     if not trained.exists():
-        # 256 points per cloud: half the PointNet cost of the small size's 512, and enough for a
-        # tabletop scene of two objects (measured: 75% on pick-place after 1500 steps).
         train = ["train", str(demos), "--out", str(ckpt), "--preset", args.preset, "--seed", str(args.seed),
                  "--points", str(args.points), "--headless"]
         train += ["--steps", str(args.steps)]
