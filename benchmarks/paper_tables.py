@@ -312,12 +312,15 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--train-args", default="", help="extra sgdapp train flags, e.g. '--lr 5e-4 --points 256'")
     ap.add_argument("--region-scales", default="1,2,4,6")
+    ap.add_argument("--presets", default=None, help="only cells of these presets, e.g. 'no-aug,sgd'")
     ap.add_argument("--ray", default=None, help="address of a Ray cluster to run the cells on")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
     if not args.report_only:
         cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
                      [float(k) for k in args.region_scales.split(",")])
+        if args.presets:
+            cells = [c for c in cells if c.preset in args.presets.split(",")]
         budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
         todo = [c for c in cells if not c.path(budget).exists()]
         print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run "
