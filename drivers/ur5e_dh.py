@@ -10,6 +10,7 @@ import numpy as np
 from sgdapp.drivers.interfaces import UnreachableTargetError
 from sgdapp.drivers.transforms import matrix_to_rotvec
 
+# UR5e DH parameters (Universal Robots, public); the MuJoCo model is built from these too.
 D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
 A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
 ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)

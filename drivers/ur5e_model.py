@@ -17,11 +17,12 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from sgdapp.drivers.ur5e_dh import ALPHA as DH_ALPHA
+from sgdapp.drivers.ur5e_dh import A as DH_A
+from sgdapp.drivers.ur5e_dh import D as DH_D
 
-# UR5e DH parameters (Universal Robots, public): d, a, alpha per joint.
-DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
-DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
-DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
+# The UR5e DH parameters (d, a, alpha per joint) live in the MuJoCo-free ur5e_dh module, so the
+# simulated arm and the mock's numpy kinematics cannot drift apart.
 
 ARM_JOINTS = (
     "shoulder_pan_joint",
