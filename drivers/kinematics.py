@@ -200,7 +200,8 @@ def tool_down_pose(position: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     return T
 
 
-def tool_yaw(tcp: np.ndarray) -> float:
-    """Yaw of the closing axis (tool y) about the base z axis, for a roughly tool-down pose."""
+def closing_axis_yaw(tcp: np.ndarray) -> float:
+    """Yaw of the closing axis (tool y) about the base z axis, for a roughly tool-down pose: the
+    angle `tool_down_pose` takes. (`drivers.motion.tool_yaw` measures the tool x axis instead.)"""
     y = tcp[:3, 1]
     return float(np.arctan2(y[1], y[0]))

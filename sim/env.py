@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 from sgdapp.drivers.interfaces import Action, CameraInfo, Observation, RobotState
-from sgdapp.drivers.kinematics import UR5eKinematics, tool_yaw
+from sgdapp.drivers.kinematics import UR5eKinematics, closing_axis_yaw
 from sgdapp.drivers.motion import MotionStreamer, WorkspaceBox, stream_chunk
 from sgdapp.sim.camera import CameraConfig
 from sgdapp.sim.robot import HOME_Q, SimCamera, SimRobot
@@ -71,7 +71,7 @@ class SimEnv:
         self.steps = 0
         self.seed: int | None = None
         home = self.kinematics.fk(HOME_Q)
-        self.home_yaw = tool_yaw(home)
+        self.home_yaw = closing_axis_yaw(home)
         self.streamer_config = sim_streamer_config(float(self.model.opt.timestep), config.workspace, config.max_delta)
         self.streamer = MotionStreamer(self.streamer_config, home)
 

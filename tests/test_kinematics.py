@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 from sgdapp.drivers.interfaces import UnreachableTargetError
-from sgdapp.drivers.kinematics import UR5eKinematics, tool_down_pose, tool_yaw
+from sgdapp.drivers.kinematics import UR5eKinematics, closing_axis_yaw, tool_down_pose
 from sgdapp.drivers.ur5e_model import (
     DH_A,
     DH_ALPHA,
@@ -85,7 +85,7 @@ def test_ik_round_trips_and_stays_near_the_seed(kin):
 def test_tool_down_pose_round_trips_yaw():
     for yaw in np.linspace(-3, 3, 13):
         T = tool_down_pose(np.array([0.4, 0.1, 0.2]), yaw)
-        assert np.isclose(tool_yaw(T), yaw)
+        assert np.isclose(closing_axis_yaw(T), yaw)
         np.testing.assert_allclose(T[:3, 2], [0, 0, -1])
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
 
