@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sgdapp.app.cell import CellConfig, CellError, default_cell, load_cell
 from sgdapp.app.errors import CliError
 from sgdapp.drivers.interfaces import (
     Action,
@@ -32,7 +33,7 @@ from sgdapp.drivers.interfaces import (
     UnreachableTargetError,
 )
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, actions_to_targets, tool_yaw
-from sgdapp.sim.workspace import TABLE_WORKSPACE, sim_streamer_config
+from sgdapp.sim.workspace import sim_streamer_config
 
 ROBOTS = ("sim", "ur5e")
 CAMERAS = ("sim", "realsense")
@@ -41,12 +42,19 @@ CAMERAS = ("sim", "realsense")
 def add_hardware_args(p: argparse.ArgumentParser, task_required: bool = False) -> None:
     """The flags every mode that touches hardware shares."""
     p.add_argument("--robot", default="sim", choices=ROBOTS, help="sim: the MuJoCo stand-in; ur5e: a UR5e over RTDE")
+    add_rig_args(p)
+
+
+def add_rig_args(p: argparse.ArgumentParser) -> None:
+    """Everything but --robot (which `record` declares itself, with its own help)."""
     p.add_argument("--host", default="127.0.0.1", help="UR controller address (with --robot ur5e)")
     p.add_argument("--camera", default=None, choices=CAMERAS,
                    help="camera (default: sim with --robot sim, realsense with --robot ur5e)")
     p.add_argument("--serial", default=None, help="RealSense serial number (default: the first camera found)")
     p.add_argument("--calibration", type=Path, default=None,
                    help="hand-eye calibration JSON: the camera pose in the robot base frame (RealSense)")
+    p.add_argument("--cell", type=Path, default=None,
+                   help="cell JSON: home joints and the TCP workspace box (default: the stand-in's table)")
 
 
 class HardwareError(RuntimeError):
@@ -62,6 +70,11 @@ class Rig:
     kind: str
     env: Any = None  # sgdapp.sim.env.SimEnv in the stand-in, else None
     closers: list[Callable[[], None]] = field(default_factory=list)
+    cell: CellConfig | None = None  # home and workspace box; None: the stand-in's (see app/cell.py)
+
+    @property
+    def cell_config(self) -> CellConfig:
+        return self.cell if self.cell is not None else default_cell()
 
     def close(self) -> None:
         for fn in reversed(self.closers):
@@ -81,6 +94,7 @@ class RigSpec:
     realtime: bool = True
     serial: str | None = None
     calibration: Path | None = None
+    cell: Path | None = None  # cell JSON (home, workspace box); None: the stand-in's table
     ports: Any = None  # MockPorts-like object (tests, `sgdapp mock-ur` on other ports)
     region_scale: float = 1.0
     watchdog: float | None = None  # UR control program watchdog, s (None: the driver's 0.1 s)
@@ -88,7 +102,7 @@ class RigSpec:
 
     @staticmethod
     def from_args(args: argparse.Namespace, **overrides: Any) -> RigSpec:
-        keys = ("robot", "camera", "host", "task", "width", "height", "serial", "calibration", "region_scale")
+        keys = ("robot", "camera", "host", "task", "width", "height", "serial", "calibration", "cell", "region_scale")
         kw = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
         kw.update(overrides)
         return RigSpec(**kw)
@@ -101,14 +115,18 @@ def build_rig(spec: RigSpec) -> Rig:
     camera = spec.camera or ("sim" if spec.robot == "sim" else "realsense")
     if camera not in CAMERAS:
         raise HardwareError(f"unknown camera {camera!r}; choose one of {', '.join(CAMERAS)}")
+    try:  # checked before anything connects or moves
+        cell = load_cell(spec.cell)
+    except CellError as exc:
+        raise HardwareError(str(exc)) from exc
     if spec.robot == "sim":
         if camera != "sim":
             raise HardwareError("the stand-in renders its own camera: use --camera sim with --robot sim")
         env = _sim_env(spec)
-        rig = Rig(robot=env.robot, camera=ThreadSimCamera(env), kind="sim", env=env)
+        rig = Rig(robot=env.robot, camera=ThreadSimCamera(env), kind="sim", env=env, cell=cell)
         return rig
     robot = _ur5e(spec)
-    rig = Rig(robot=robot, camera=None, kind="ur5e")  # type: ignore[arg-type]
+    rig = Rig(robot=robot, camera=None, kind="ur5e", cell=cell)  # type: ignore[arg-type]
     rig.closers.append(robot.close)
     try:
         if camera == "realsense":
@@ -248,11 +266,8 @@ class MirroredSimCamera:
 
 
 def home_pose(rig: Rig) -> np.ndarray:
-    """The pose the reset phase returns to: the stand-in's home, above the table's near half."""
-    from sgdapp.drivers.kinematics import UR5eKinematics
-    from sgdapp.sim.robot import HOME_Q
-
-    return UR5eKinematics().fk(HOME_Q)
+    """The pose the reset phase returns to: the cell's home (the stand-in's: above the table)."""
+    return rig.cell_config.home_tcp()
 
 
 class RigSource:
@@ -263,8 +278,9 @@ class RigSource:
     """
 
     def __init__(self, rig: Rig, control_hz: float = 10.0, max_steps: int | None = None,
-                 box: WorkspaceBox = TABLE_WORKSPACE) -> None:  # the stand-in's table, a sane tabletop default
+                 box: WorkspaceBox | None = None) -> None:
         self.rig = rig
+        box = box if box is not None else rig.cell_config.box
         self.control_hz = control_hz
         self._max_steps = max_steps
         period = float(rig.robot.period)

@@ -9,18 +9,15 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from sgdapp.app.errors import CliError
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
     """Flags only the interactive recorder uses (the parser's --robot already exists)."""
-    p.add_argument("--host", default="127.0.0.1", help="UR controller address (with --robot ur5e)")
-    p.add_argument("--camera", default=None, choices=["sim", "realsense"],
-                   help="camera (default: sim with --robot sim, realsense with --robot ur5e)")
-    p.add_argument("--serial", default=None, help="RealSense serial number (default: the first found)")
-    p.add_argument("--calibration", type=Path, default=None, help="hand-eye calibration JSON (RealSense)")
+    from sgdapp.app.hardware import add_rig_args
+
+    add_rig_args(p)
     p.add_argument("--max-steps", type=int, default=None, help="episode length cap in 10 Hz steps")
 
 
