@@ -47,7 +47,8 @@ def test_a_cell_file_sets_home_and_box(tmp_path):
     ({"home_q": [*OTHER_HOME[:2], 4.0, *OTHER_HOME[3:]], "workspace": BOX}, "home_q[2] = 4.0000 rad is outside"),
     ({"home_q": OTHER_HOME, "workspace": {"min": [0.7, -0.5, 0.02], "max": [0.2, 0.5, 0.5]}}, "must be below"),
     ({"home_q": OTHER_HOME, "workspace": {"min": [200, -500, 20], "max": [700, 500, 500]}}, "far beyond the UR5e"),
-    ({"home_q": OTHER_HOME, "workspace": {"min": [0.2, -0.5, 0.3], "max": [0.7, 0.5, 0.5]}}, "outside the workspace box"),
+    ({"home_q": OTHER_HOME, "workspace": {"min": [0.2, -0.5, 0.3], "max": [0.7, 0.5, 0.5]}},
+     "outside the workspace box"),
     ({"home_q": OTHER_HOME, "workspace": {"min": [0, 0, 0]}}, "workspace must be"),
 ])
 def test_bad_cell_files_are_refused_with_the_reason(tmp_path, data, needle):
