@@ -24,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for demos, checkpoint and results")
     p.add_argument("--demos", type=int, default=10)
     p.add_argument("--preset", default="sgd")
-    p.add_argument("--steps", type=int, default=1500, help="training steps (default %(default)s: ~5 min on 2 cores)")
+    p.add_argument("--steps", type=int, default=3000,
+                   help="training steps (default %(default)s: ~7.5 min on 2 quiet cores; measured 46/50 on pick-place)")
     p.add_argument("--points", type=int, default=256, help="points per cloud (default %(default)s)")
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes")
