@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--demos", type=int, default=10)
     p.add_argument("--preset", default="sgd")
     p.add_argument("--steps", type=int, default=3000,
-                   help="training steps (default %(default)s: ~7.5 min on 2 quiet cores; measured 46/50 on pick-place)")
+                   help="training steps (default %(default)s: ~8 min on 2 quiet cores)")
     p.add_argument("--points", type=int, default=256, help="points per cloud (default %(default)s)")
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes")
