@@ -9,7 +9,7 @@ so it lives in `.venv-mw`). Each cell (task, preset, training seed, setting) run
 real command line of that environment: `sgdapp metaworld record` (10 successful scripted demos,
 seeds from 0), `sgdapp train` (unchanged) and `sgdapp metaworld eval` (200-step episodes on
 evaluation seeds disjoint from the demo seeds). Its JSON lands in
-`benchmarks/results/metaworld_cells/` and is skipped on the next run; demos, checkpoints and
+`benchmarks/results/metaworld_cells/BUDGET/` and is skipped on the next run with that budget; demos, checkpoints and
 logs stay under `benchmarks/results/work/metaworld/` (not committed). Cells run one at a time:
 CPU training is the bottleneck and two trainings on two cores only slow each other down.
 `--report-only` rebuilds `benchmarks/results/metaworld.{md,json}`.
@@ -25,11 +25,11 @@ import json
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_tables import CAMERA_OFFSETS, Budget, Cell, _locked, _run, machine
+from paper_tables import CAMERA_OFFSETS, Budget, Cell, _locked, _run, machine, write_json_atomic
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -50,25 +50,18 @@ def sgdapp() -> list[str]:
     return [str(VENV_SGDAPP)] if VENV_SGDAPP.exists() else [sys.executable, "-m", "sgdapp.app.cli"]
 
 
-@dataclass(frozen=True)
-class MWCell(Cell):
-    @property
-    def path(self) -> Path:
-        return CELLS / f"{self.key}.json"
-
-
-def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scales: list[float]) -> list[MWCell]:
-    cells: list[MWCell] = []
+def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scales: list[float]) -> list[Cell]:
+    cells: list[Cell] = []
     for task in tasks:
         for exp in experiments:
             for seed in seeds:
                 if exp == "main":
-                    cells += [MWCell(exp, task, p, seed, "k=1") for p in ("sgd", "dp3")]
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in ("sgd", "dp3")]
                 elif exp == "region" and task in REGION_TASKS:
-                    cells += [MWCell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
+                    cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
                               for k in region_scales if k != 1.0 for p in ("sgd", "dp3")]
                 elif exp == "camera" and task in REGION_TASKS:
-                    cells += [MWCell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
+                    cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
                               for name, off in CAMERA_OFFSETS.items() for p in ("sgd", "dp3")]
     return cells
 
@@ -100,8 +93,7 @@ def n_labels(task: str) -> int:
 
 
 def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float, dict]:
-    extra = "_".join(a.strip("-").replace(".", "p") for a in budget.train_args)
-    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.steps}x{budget.batch}{'_' + extra if extra else ''}"
+    ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.tag}"
     log = WORK / "logs" / f"train_{ckpt.name}.log"
     data = ensure_demos(task, budget)
     with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
@@ -115,10 +107,11 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
         return ckpt, float(stamp.read_text()), train_stats(log)
 
 
-def run_cell(cell: MWCell, budget: Budget, episodes: int) -> dict:
+def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     """Train (or reuse) the checkpoint, evaluate, write the cell's JSON; returns it."""
-    if cell.path.exists():
-        return json.loads(cell.path.read_text())
+    path = cell.path(budget, CELLS)
+    if path.exists():
+        return json.loads(path.read_text())
     ckpt, train_s, stats = ensure_checkpoint(cell.task, cell.preset, cell.seed, budget)
     out = WORK / "eval" / f"{cell.key}.json"
     offset = ",".join(f"{v:g}" for v in cell.camera_offset)
@@ -131,10 +124,7 @@ def run_cell(cell: MWCell, budget: Budget, episodes: int) -> dict:
               "checkpoint": str(ckpt), "machine": machine(),
               **{k: report[k] for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high",
                                         "seeds", "max_steps", "wall_s")}}
-    cell.path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cell.path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(cell.path)
+    write_json_atomic(path, result)
     return result
 
 
@@ -238,9 +228,10 @@ def main() -> None:
         cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
                      [float(k) for k in args.region_scales.split(",")])
         cells = [c for c in cells if c.preset in args.presets.split(",")]
-        todo = [c for c in cells if not c.path.exists()]
-        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run", flush=True)
         budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
+        todo = [c for c in cells if not c.path(budget, CELLS).exists()]
+        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run "
+              f"(budget {budget.tag})", flush=True)
         for c in todo:  # one at a time (see the module docstring)
             try:
                 r = run_cell(c, budget, args.episodes)

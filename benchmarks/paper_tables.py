@@ -83,8 +83,16 @@ class Cell:
     def key(self) -> str:
         return f"{self.experiment}/{self.task}_{self.preset}_s{self.seed}_{self.setting.replace(':', '-')}"
 
-    def path(self, budget: Budget) -> Path:
-        return CELLS / budget.tag / f"{self.key}.json"
+    def path(self, budget: Budget, root: Path = CELLS) -> Path:
+        return root / budget.tag / f"{self.key}.json"
+
+
+def write_json_atomic(path: Path, obj: dict) -> None:
+    """A cell's JSON appears whole or not at all (an interrupted run leaves no half cell)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.replace(path)
 
 
 def plan(experiments: list[str], tasks: list[str], seeds: list[int],
@@ -172,10 +180,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, "checkpoint": str(ckpt),
               "machine": machine(), **{k: report[k] for k in ("task", "episodes", "successes", "success_rate",
                                                                 "ci95_low", "ci95_high", "seeds", "wall_s")}}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(path)
+    write_json_atomic(path, result)
     return result
 
 
