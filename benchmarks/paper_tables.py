@@ -95,8 +95,9 @@ def write_json_atomic(path: Path, obj: dict) -> None:
     tmp.replace(path)
 
 
-def plan(experiments: list[str], tasks: list[str], seeds: list[int],
-         region_scales: list[float] = (1.0, 2.0, 4.0, 6.0)) -> list[Cell]:
+def plan(
+    experiments: list[str], tasks: list[str], seeds: list[int], region_scales: list[float] = (1.0, 2.0, 4.0, 6.0)
+) -> list[Cell]:
     cells: list[Cell] = []
     for exp in experiments:
         for task in tasks:
@@ -106,11 +107,17 @@ def plan(experiments: list[str], tasks: list[str], seeds: list[int],
                 elif exp == "ablations":
                     cells += [Cell(exp, task, p, seed, "k=1") for p in ("no-cat", "base-frame", "no-aug")]
                 elif exp == "region" and task in REGION_TASKS:
-                    cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
-                              for p in ("sgd", "dp3") for k in region_scales]
+                    cells += [
+                        Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
+                        for p in ("sgd", "dp3")
+                        for k in region_scales
+                    ]
                 elif exp == "camera":
-                    cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
-                              for p in ("sgd", "dp3") for name, off in CAMERA_OFFSETS.items()]
+                    cells += [
+                        Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
+                        for p in ("sgd", "dp3")
+                        for name, off in CAMERA_OFFSETS.items()
+                    ]
     return cells
 
 
@@ -138,9 +145,27 @@ def ensure_demos(task: str, budget: Budget) -> Path:
     data = WORK / "data" / task
     with _locked(WORK / "locks" / f"data_{task}.lock"):
         if not (data / "dataset.json").exists():
-            _run([*SGDAPP, "record", "--robot", "sim", "--teleop", "expert", "--task", task, "--episodes",
-                  str(budget.demos), "--out", str(data), "--seed", "0", "--until-success", "--headless"],
-                 WORK / "logs" / f"record_{task}.log")
+            _run(
+                [
+                    *SGDAPP,
+                    "record",
+                    "--robot",
+                    "sim",
+                    "--teleop",
+                    "expert",
+                    "--task",
+                    task,
+                    "--episodes",
+                    str(budget.demos),
+                    "--out",
+                    str(data),
+                    "--seed",
+                    "0",
+                    "--until-success",
+                    "--headless",
+                ],
+                WORK / "logs" / f"record_{task}.log",
+            )
     return data
 
 
@@ -151,9 +176,27 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
         stamp = ckpt / "train_wall_s.txt"
         if not stamp.exists():
             t0 = time.perf_counter()
-            _run([*SGDAPP, "train", str(data), "--out", str(ckpt), "--preset", preset, "--steps", str(budget.steps),
-                  "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto", *budget.train_args],
-                 WORK / "logs" / f"train_{ckpt.name}.log")
+            _run(
+                [
+                    *SGDAPP,
+                    "train",
+                    str(data),
+                    "--out",
+                    str(ckpt),
+                    "--preset",
+                    preset,
+                    "--steps",
+                    str(budget.steps),
+                    "--batch",
+                    str(budget.batch),
+                    "--seed",
+                    str(seed),
+                    "--device",
+                    "auto",
+                    *budget.train_args,
+                ],
+                WORK / "logs" / f"train_{ckpt.name}.log",
+            )
             stamp.write_text(f"{time.perf_counter() - t0:.1f}\n")
         return ckpt, float(stamp.read_text())
 
@@ -173,13 +216,39 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     out = WORK / "eval" / ckpt.name / f"{name}.json"
     with _locked(WORK / "locks" / f"eval_{ckpt.name}_{name}.lock"):
         if not out.exists():
-            _run([*SGDAPP, "eval", "--ckpt", str(ckpt), "--task", cell.task, "--episodes", str(episodes),
-                  "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
-                  "--out", str(out), "--json"], WORK / "logs" / f"eval_{ckpt.name}_{name}.log")
+            _run(
+                [
+                    *SGDAPP,
+                    "eval",
+                    "--ckpt",
+                    str(ckpt),
+                    "--task",
+                    cell.task,
+                    "--episodes",
+                    str(episodes),
+                    "--region-scale",
+                    str(cell.region_scale),
+                    f"--camera-offset={offset}",
+                    "--seed",
+                    str(cell.seed),
+                    "--out",
+                    str(out),
+                    "--json",
+                ],
+                WORK / "logs" / f"eval_{ckpt.name}_{name}.log",
+            )
     report = json.loads(out.read_text())
-    result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, "checkpoint": str(ckpt),
-              "machine": machine(), **{k: report[k] for k in ("task", "episodes", "successes", "success_rate",
-                                                                "ci95_low", "ci95_high", "seeds", "wall_s")}}
+    result = {
+        "cell": asdict(cell),
+        "budget": asdict(budget),
+        "train_wall_s": train_s,
+        "checkpoint": str(ckpt),
+        "machine": machine(),
+        **{
+            k: report[k]
+            for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
+        },
+    }
     write_json_atomic(path, result)
     return result
 
@@ -189,6 +258,7 @@ def machine() -> str:
 
 
 # --- reporting ---------------------------------------------------------------------------------
+
 
 def load_cells() -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(CELLS.rglob("*.json"))]
@@ -204,32 +274,51 @@ def aggregate(results: list[dict]) -> dict:
     table = {}
     for (exp, tag, task, preset, setting), rs in sorted(groups.items()):
         rates = [r["success_rate"] for r in rs]
-        table.setdefault(f"{exp}, {tag}", []).append({
-            "task": task, "preset": preset, "setting": setting, "seeds": sorted(r["cell"]["seed"] for r in rs),
-            "episodes_per_seed": rs[0]["episodes"], "mean_success": sum(rates) / len(rates),
-            "per_seed": rates, "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
-            "train_wall_s": [r["train_wall_s"] for r in rs], "budget": rs[0]["budget"],
-        })
+        table.setdefault(f"{exp}, {tag}", []).append(
+            {
+                "task": task,
+                "preset": preset,
+                "setting": setting,
+                "seeds": sorted(r["cell"]["seed"] for r in rs),
+                "episodes_per_seed": rs[0]["episodes"],
+                "mean_success": sum(rates) / len(rates),
+                "per_seed": rates,
+                "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
+                "train_wall_s": [r["train_wall_s"] for r in rs],
+                "budget": rs[0]["budget"],
+            }
+        )
     return table
 
 
 def markdown(table: dict) -> str:
-    lines = ["# The paper's experiments on the UR5e stand-in", "",
-             f"Machine: {machine()}. Success rates are means over the training seeds listed, "
-             "each from the stated number of closed-loop evaluation episodes on evaluation seeds that "
-             "never overlap the demo seeds (demos: 10 expert episodes, seeds from 0, k = 1).", ""]
+    lines = [
+        "# The paper's experiments on the UR5e stand-in",
+        "",
+        f"Machine: {machine()}. Success rates are means over the training seeds listed, "
+        "each from the stated number of closed-loop evaluation episodes on evaluation seeds that "
+        "never overlap the demo seeds (demos: 10 expert episodes, seeds from 0, k = 1).",
+        "",
+    ]
     for exp, rows in table.items():
         budget = rows[0]["budget"]
         extra = " ".join(budget.get("train_args", []))
-        lines += [f"## {exp}", "", f"Budget: {budget['steps']} steps of batch {budget['batch']}"
-                  f"{' (' + extra + ')' if extra else ''}; preset defaults otherwise (small network, 3.62M).", "",
-                  "| task | preset | setting | success % | per seed | episodes/seed | train min |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## {exp}",
+            "",
+            f"Budget: {budget['steps']} steps of batch {budget['batch']}"
+            f"{' (' + extra + ')' if extra else ''}; preset defaults otherwise (small network, 3.62M).",
+            "",
+            "| task | preset | setting | success % | per seed | episodes/seed | train min |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for r in rows:
             per = ", ".join(f"{100 * v:.0f}" for v in r["per_seed"])
             train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
-            lines.append(f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | "
-                         f"{per} (seeds {r['seeds']}) | {r['episodes_per_seed']} | {train_min:.1f} |")
+            lines.append(
+                f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | "
+                f"{per} (seeds {r['seeds']}) | {r['episodes_per_seed']} | {train_min:.1f} |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -247,8 +336,9 @@ def plots(table: dict) -> list[Path]:
     for exp, rows in table.items():
         fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 3.5))
         labels = [f"{r['task']}\n{r['preset']}\n{r['setting']}" for r in rows]
-        colours = ["tab:blue" if r["preset"] == "sgd" else "tab:orange" if r["preset"] == "dp3" else "tab:green"
-                   for r in rows]
+        colours = [
+            "tab:blue" if r["preset"] == "sgd" else "tab:orange" if r["preset"] == "dp3" else "tab:green" for r in rows
+        ]
         ax.bar(range(len(rows)), [100 * r["mean_success"] for r in rows], color=colours)
         ax.set_xticks(range(len(rows)), labels, fontsize=6)
         ax.set_ylabel("success %")
@@ -277,6 +367,7 @@ def report() -> None:
 
 
 # --- execution ---------------------------------------------------------------------------------
+
 
 def run_local(cells: list[Cell], budget: Budget, episodes: int, workers: int) -> None:
     with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -322,14 +413,20 @@ def main() -> None:
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
     if not args.report_only:
-        cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
-                     [float(k) for k in args.region_scales.split(",")])
+        cells = plan(
+            args.experiments.split(","),
+            args.tasks.split(","),
+            [int(s) for s in args.seeds.split(",")],
+            [float(k) for k in args.region_scales.split(",")],
+        )
         if args.presets:
             cells = [c for c in cells if c.preset in args.presets.split(",")]
         budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
         todo = [c for c in cells if not c.path(budget).exists()]
-        print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run "
-              f"(budget {budget.tag})", flush=True)
+        print(
+            f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run (budget {budget.tag})",
+            flush=True,
+        )
         if args.ray:
             run_ray(todo, budget, args.episodes, args.ray)
         else:

@@ -21,17 +21,51 @@ def one_thread():
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "push"
-    rc = main(["record", "--robot", "sim", "--teleop", "expert", "--task", "push", "--episodes", "2",
-               "--out", str(out), "--seed", "0", "--until-success", "--headless", "--width", "160",
-               "--height", "120"])
+    rc = main(
+        [
+            "record",
+            "--robot",
+            "sim",
+            "--teleop",
+            "expert",
+            "--task",
+            "push",
+            "--episodes",
+            "2",
+            "--out",
+            str(out),
+            "--seed",
+            "0",
+            "--until-success",
+            "--headless",
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ]
+    )
     assert rc == 0
     return out
 
 
 def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path, capsys):
     ckpt = tmp_path / "ckpt"
-    args = ["train", str(dataset), "--out", str(ckpt), "--steps", "4", "--batch", "8", "--points", "64",
-            "--device", "cpu", "--threads", "1"]
+    args = [
+        "train",
+        str(dataset),
+        "--out",
+        str(ckpt),
+        "--steps",
+        "4",
+        "--batch",
+        "8",
+        "--points",
+        "64",
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+    ]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "2 episodes" in out and "4/4" in out and "steps/s" in out
@@ -60,8 +94,24 @@ def test_bad_arguments_and_datasets_are_user_errors(tmp_path, dataset, capsys):
     assert "cannot open dataset" in capsys.readouterr().err
     assert main(["train", str(dataset), "--out", str(tmp_path / "c"), "--batch", "0"]) == 2
     assert "--batch must be positive" in capsys.readouterr().err
-    assert main(["train", str(dataset), "--out", str(tmp_path / "c"), "--resume", "--steps", "2",
-                 "--points", "64", "--threads", "1"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                str(dataset),
+                "--out",
+                str(tmp_path / "c"),
+                "--resume",
+                "--steps",
+                "2",
+                "--points",
+                "64",
+                "--threads",
+                "1",
+            ]
+        )
+        == 2
+    )
     assert "no checkpoint" in capsys.readouterr().err
 
 

@@ -22,10 +22,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("dataset", help="dataset folder (from `sgdapp record`)")
     p.add_argument("--out", required=True, help="checkpoint folder to write (and to resume from)")
-    p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(METHOD_PRESETS),
-                   help="method: sgd (the paper), dp3 (baseline), or an ablation (default %(default)s)")
-    p.add_argument("--size", default=DEFAULT_SIZE, choices=sorted(SIZES),
-                   help="network size: small (CPU default) or paper (default %(default)s)")
+    p.add_argument(
+        "--preset",
+        default=DEFAULT_PRESET,
+        choices=sorted(METHOD_PRESETS),
+        help="method: sgd (the paper), dp3 (baseline), or an ablation (default %(default)s)",
+    )
+    p.add_argument(
+        "--size",
+        default=DEFAULT_SIZE,
+        choices=sorted(SIZES),
+        help="network size: small (CPU default) or paper (default %(default)s)",
+    )
     length = p.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, help=f"optimiser steps (default {DEFAULT_STEPS})")
     length.add_argument("--epochs", type=int, help="passes over the training samples instead of --steps")
@@ -40,8 +48,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--include-incomplete", action="store_true", help="also train on incomplete episodes")
     p.add_argument("--include-failed", action="store_true", help="also train on episodes marked failed")
-    p.add_argument("--headless", action="store_true",
-                   help="progress lines instead of the train screen (automatic when stdout is not a terminal)")
+    p.add_argument(
+        "--headless",
+        action="store_true",
+        help="progress lines instead of the train screen (automatic when stdout is not a terminal)",
+    )
     p.set_defaults(func=run)
 
 
@@ -86,15 +97,23 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
     entries = usable_entries(args.dataset, args.include_incomplete, args.include_failed)
-    print(f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
-          f"size {args.size}")
+    print(
+        f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
+        f"size {args.size}"
+    )
     frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
     samples = make_samples(frames, cfg)
     steps = args.steps or DEFAULT_STEPS
     if args.epochs:
         steps = args.epochs * -(-len(samples.obs_index) // args.batch)
-    train = TrainConfig(steps=steps, batch_size=args.batch, seed=args.seed, device=args.device,
-                        checkpoint_every=args.checkpoint_every, threads=choose_threads(args.threads))
+    train = TrainConfig(
+        steps=steps,
+        batch_size=args.batch,
+        seed=args.seed,
+        device=args.device,
+        checkpoint_every=args.checkpoint_every,
+        threads=choose_threads(args.threads),
+    )
     if args.lr:
         train.lr = args.lr
     try:
@@ -104,9 +123,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"resuming at step {trainer.step}")
     except PolicyError as exc:
         raise CliError(str(exc)) from exc
-    print(f"model: {count_parameters(trainer.model) / 1e6:.2f}M parameters on {trainer.device}; "
-          f"{len(samples.obs_index)} samples, {steps} steps of batch {args.batch} "
-          f"({steps / trainer.steps_per_epoch():.0f} epochs)")
+    print(
+        f"model: {count_parameters(trainer.model) / 1e6:.2f}M parameters on {trainer.device}; "
+        f"{len(samples.obs_index)} samples, {steps} steps of batch {args.batch} "
+        f"({steps / trainer.steps_per_epoch():.0f} epochs)"
+    )
     tty = sys.stdout.isatty()
     if tty and not args.headless:
         from sgdapp.app.tui.train_screen import TrainerJob, run_train_tui
@@ -117,8 +138,10 @@ def run(args: argparse.Namespace) -> int:
     def show(p: Progress) -> None:
         width = 30
         done = int(width * p.step / p.total)
-        line = (f"[{'#' * done}{'.' * (width - done)}] {p.step}/{p.total} loss {p.loss:.4f} "
-                f"{p.steps_per_s:.2f} steps/s ETA {_fmt_time(p.eta_s)}")
+        line = (
+            f"[{'#' * done}{'.' * (width - done)}] {p.step}/{p.total} loss {p.loss:.4f} "
+            f"{p.steps_per_s:.2f} steps/s ETA {_fmt_time(p.eta_s)}"
+        )
         if tty:
             print("\r" + line, end="" if p.step < p.total else "\n", flush=True)
         else:
