@@ -16,6 +16,7 @@ import numpy as np
 from sgdapp.app.errors import CliError
 from sgdapp.policy.config import PolicyConfig
 from sgdapp.policy.data import Frames, build_frames, cache_key, load_frames, save_frames
+from sgdapp.policy.errors import EmptyCloudError
 
 CACHE_DIR = ".sgp-cache"
 
@@ -46,8 +47,10 @@ def clean_actions(arrays: dict[str, Any], where: str) -> dict[str, Any]:
         raise CliError(f"{where}: no frame has an action")
     last = int(np.flatnonzero(~missing)[-1]) + 1
     if last < len(a):
-        arrays = {k: (v[:last] if isinstance(v, np.ndarray) and k != "K" and len(v) == len(a) else v)
-                  for k, v in arrays.items()}
+        arrays = {
+            k: (v[:last] if isinstance(v, np.ndarray) and k != "K" and len(v) == len(a) else v)
+            for k, v in arrays.items()
+        }
         a, missing = a[:last], missing[:last]
     if missing.any():
         if missing.mean() > 0.1:
@@ -117,6 +120,9 @@ def prepare_frames(
 
     try:
         frames = build_frames(episodes(), cfg, seed=seed, progress=progress)
+    except EmptyCloudError as exc:
+        box = ", ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(cfg.sgp.crop_min, cfg.sgp.crop_max, strict=True))
+        raise CliError(f"{exc}; the crop (--crop) is x, y, z = {box} m in the {cfg.sgp.frame} frame") from exc
     except ValueError as exc:  # PolicyInputError and friends
         raise CliError(str(exc)) from exc
     try:

@@ -4,11 +4,16 @@
         [--tasks pick-place,push,sweep-into,shelf-place] [--seeds 0,1,2] [--episodes 50]
         [--steps 3000] [--batch 64] [--workers 2] [--ray ADDRESS] [--report-only]
 
-1. main: success with 10 demos, presets `sgd` and `dp3`, every task (k = 1, nominal camera).
+1. main: success with 10 demos, presets `sgd` and `dp3`, and `dp3-crop`, every task (k = 1,
+   nominal camera).
 2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1).
 3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
-   `sgd` against `dp3` (demos always come from k = 1, the "demonstrated region").
+   `sgd` against `dp3` and `dp3-crop` (demos always come from k = 1, the "demonstrated region").
 4. camera: six offsets of the camera, `sgd` against `dp3`.
+
+`dp3-crop` is not a policy preset but a benchmark variant: preset `dp3` trained with
+`--crop` set to the task's workspace in the base frame (`VARIANTS`), as DP3 crops its cloud;
+plain `dp3` keeps the presets' +-1 m box, so most of its farthest-point sample lands on the table.
 
 Every cell (task, preset, training seed, setting) is an independent job through the real
 command line (`sgdapp record`, `sgdapp train`, `sgdapp eval`); its JSON lands in
@@ -54,6 +59,44 @@ CAMERA_OFFSETS = {
 REGION_TASKS = ("pick-place", "push", "sweep-into")
 ALL_TASKS = ("pick-place", "push", "sweep-into", "shelf-place")
 
+# DP3's workspace crop on the stand-in, base frame, metres (x0, y0, z0, x1, y1, z1): the xy of
+# sim/workspace.py's TABLE_WORKSPACE, z up to its 0.45. z starts at 1 mm: the table top renders
+# at z = 0 (+-2e-7) and the goal discs' tops at z = 0.002, so the table goes and the discs stay;
+# cubes, the puck and the 8 cm shelf lie inside the box at every region scale up to k = 6.
+WORKSPACE_CROP = (0.22, -0.42, 0.001, 0.75, 0.42, 0.45)
+# sweep-into's target is the hole's tray, below the table top (floor at z = -0.06): its box
+# reaches down to it, so there the table inside the xy box stays in the cloud.
+TASK_CROPS = {"sweep-into": (0.22, -0.42, -0.065, 0.75, 0.42, 0.45)}
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A benchmark-level name for a policy preset plus `sgdapp train` flags (presets stay configs)."""
+
+    preset: str
+    label: str
+    crop_by_task: bool = False  # adds --crop with TASK_CROPS.get(task, WORKSPACE_CROP)
+
+    def train_flags(self, task: str) -> tuple[str, ...]:
+        if not self.crop_by_task:
+            return ()
+        box = TASK_CROPS.get(task, WORKSPACE_CROP)
+        return (f"--crop={','.join(f'{v:g}' for v in box)}",)
+
+
+VARIANTS = {
+    "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True),
+}
+"""Names that cells, checkpoints and tables use like presets, each mapped to a preset and flags."""
+BASELINES = ("sgd", "dp3", "dp3-crop")
+"""What main and region compare."""
+
+
+def train_preset_and_flags(name: str, task: str) -> tuple[str, tuple[str, ...]]:
+    """The `--preset` and extra `sgdapp train` flags behind a cell's preset (or variant) name."""
+    variant = VARIANTS.get(name)
+    return (variant.preset, variant.train_flags(task)) if variant else (name, ())
+
 
 @dataclass(frozen=True)
 class Budget:
@@ -83,8 +126,8 @@ class Cell:
     def key(self) -> str:
         return f"{self.experiment}/{self.task}_{self.preset}_s{self.seed}_{self.setting.replace(':', '-')}"
 
-    def path(self, budget: Budget, root: Path = CELLS) -> Path:
-        return root / budget.tag / f"{self.key}.json"
+    def path(self, budget: Budget, root: Path | None = None) -> Path:
+        return (CELLS if root is None else root) / budget.tag / f"{self.key}.json"
 
 
 def write_json_atomic(path: Path, obj: dict) -> None:
@@ -103,13 +146,13 @@ def plan(
         for task in tasks:
             for seed in seeds:
                 if exp == "main":
-                    cells += [Cell(exp, task, p, seed, "k=1") for p in ("sgd", "dp3")]
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in BASELINES]
                 elif exp == "ablations":
                     cells += [Cell(exp, task, p, seed, "k=1") for p in ("no-cat", "base-frame", "no-aug")]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [
                         Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
-                        for p in ("sgd", "dp3")
+                        for p in BASELINES
                         for k in region_scales
                     ]
                 elif exp == "camera":
@@ -170,7 +213,9 @@ def ensure_demos(task: str, budget: Budget) -> Path:
 
 
 def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float]:
+    """`preset` may be a variant name: the checkpoint folder is named after it, so never shared."""
     ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.tag}"
+    train_preset, flags = train_preset_and_flags(preset, task)
     data = ensure_demos(task, budget)
     with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
         stamp = ckpt / "train_wall_s.txt"
@@ -184,7 +229,7 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
                     "--out",
                     str(ckpt),
                     "--preset",
-                    preset,
+                    train_preset,
                     "--steps",
                     str(budget.steps),
                     "--batch",
@@ -194,6 +239,7 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
                     "--device",
                     "auto",
                     *budget.train_args,
+                    *flags,
                 ],
                 WORK / "logs" / f"train_{ckpt.name}.log",
             )
@@ -238,11 +284,16 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
                 WORK / "logs" / f"eval_{ckpt.name}_{name}.log",
             )
     report = json.loads(out.read_text())
+    variant = {}
+    if cell.preset in VARIANTS:
+        preset, flags = train_preset_and_flags(cell.preset, cell.task)
+        variant = {"variant": {"preset": preset, "train_flags": list(flags)}}
     result = {
         "cell": asdict(cell),
         "budget": asdict(budget),
         "train_wall_s": train_s,
         "checkpoint": str(ckpt),
+        **variant,
         "machine": machine(),
         **{
             k: report[k]
@@ -286,9 +337,24 @@ def aggregate(results: list[dict]) -> dict:
                 "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
                 "train_wall_s": [r["train_wall_s"] for r in rs],
                 "budget": rs[0]["budget"],
+                # a variant's preset and train flags, as its cells recorded them
+                **({"variant": rs[0]["variant"]} if "variant" in rs[0] else {}),
             }
         )
     return table
+
+
+def preset_label(row: dict) -> str:
+    """A plain preset as itself; a variant says what it is, e.g. `dp3-crop` with its crop box."""
+    name = row["preset"]
+    if name not in VARIANTS and "variant" not in row:
+        return name
+    label = VARIANTS[name].label if name in VARIANTS else "variant"
+    recorded = row.get("variant") or {}
+    preset, flags = recorded.get("preset"), recorded.get("train_flags")
+    if preset is None:
+        preset, flags = train_preset_and_flags(name, row["task"])
+    return f"{name}: {label} (preset {preset}{', ' if flags else ''}{' '.join(flags)})"
 
 
 def markdown(table: dict) -> str:
@@ -316,8 +382,9 @@ def markdown(table: dict) -> str:
             per = ", ".join(f"{100 * v:.0f}" for v in r["per_seed"])
             train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
             lines.append(
-                f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | "
-                f"{per} (seeds {r['seeds']}) | {r['episodes_per_seed']} | {train_min:.1f} |"
+                f"| {r['task']} | {preset_label(r)} | {r['setting']} | "
+                f"{100 * r['mean_success']:.1f} | {per} (seeds {r['seeds']}) | {r['episodes_per_seed']} | "
+                f"{train_min:.1f} |"
             )
         lines.append("")
     return "\n".join(lines)
@@ -336,9 +403,8 @@ def plots(table: dict) -> list[Path]:
     for exp, rows in table.items():
         fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 3.5))
         labels = [f"{r['task']}\n{r['preset']}\n{r['setting']}" for r in rows]
-        colours = [
-            "tab:blue" if r["preset"] == "sgd" else "tab:orange" if r["preset"] == "dp3" else "tab:green" for r in rows
-        ]
+        palette = {"sgd": "tab:blue", "dp3": "tab:orange", "dp3-crop": "tab:red"}
+        colours = [palette.get(r["preset"], "tab:green") for r in rows]
         ax.bar(range(len(rows)), [100 * r["mean_success"] for r in rows], color=colours)
         ax.set_xticks(range(len(rows)), labels, fontsize=6)
         ax.set_ylabel("success %")

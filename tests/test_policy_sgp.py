@@ -173,3 +173,15 @@ def test_missing_labels_mean_all_background():
     depth, _, K, T, h = scene()
     c = observation_cloud(depth, None, K, T, h, SGPConfig(n_points=50), rng())
     assert np.all(c.labels == 0) and len(c.labels) == 50
+
+
+def test_the_crop_is_part_of_the_point_cloud_cache_key():
+    from sgdapp.policy.data import cache_key
+
+    def key(lo, hi):
+        return cache_key(SGPConfig(crop_min=lo, crop_max=hi), False, 0, ["0:abc"])
+
+    base = key((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    assert base == key((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    assert base != key((-1.0, -1.0, 0.001), (1.0, 1.0, 1.0))
+    assert base != key((-1.0, -1.0, -1.0), (1.0, 1.0, 0.45))

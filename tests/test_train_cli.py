@@ -149,3 +149,142 @@ def test_busy_machine_trains_with_one_thread(monkeypatch, capsys):
     assert train.choose_threads(2) == 2
     monkeypatch.setattr(train.os, "getloadavg", lambda: (0.2, 0.2, 0.2))
     assert train.choose_threads(None) is None
+
+
+WORKSPACE = "0.22,-0.42,0.001,0.75,0.42,0.45"  # the dp3-crop benchmark's box (base frame)
+
+
+def test_crop_flag_parses_into_a_box():
+    from sgdapp.app.arg_types import crop_box
+
+    assert crop_box(WORKSPACE) == ((0.22, -0.42, 0.001), (0.75, 0.42, 0.45))
+    assert crop_box(" -1, -1,0, 1,1,1 ") == ((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize(
+    ("crop", "message"),
+    [
+        ("0,0,0,1,1", "crop needs 6 numbers"),
+        ("0,0,0,1,1,1,1", "crop needs 6 numbers"),
+        ("0,0,a,1,1,1", "is not 6 numbers"),
+        ("nan,0,0,1,1,1", "is not finite"),
+        ("0,0,0,1,inf,1", "is not finite"),
+        ("0,1,0,1,-1,1", "not on y"),
+        ("0,0,0.5,1,1,0.5", "not on z"),
+    ],
+)
+def test_a_bad_crop_fails_before_anything_runs(tmp_path, dataset, capsys, crop, message):
+    ckpt = tmp_path / "c"
+    with pytest.raises(SystemExit) as exc:
+        main(["train", str(dataset), "--out", str(ckpt), f"--crop={crop}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --crop" in err and message in err
+    assert not ckpt.exists()
+
+
+def test_a_crop_that_misses_the_scene_is_a_user_error_before_training(tmp_path, dataset, capsys):
+    ckpt = tmp_path / "c"
+    rc = main(
+        [
+            "train",
+            str(dataset),
+            "--out",
+            str(ckpt),
+            "--crop=5,5,5,6,6,6",
+            "--steps",
+            "2",
+            "--points",
+            "64",
+            "--device",
+            "cpu",
+            "--threads",
+            "1",
+        ]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "empty" in err and "--crop" in err and "5..6" in err
+    assert not (ckpt / "manifest.json").exists()
+
+
+def test_crop_is_saved_keys_the_cache_and_crops_at_inference(dataset, tmp_path, capsys):
+    from sgdapp.app.training import prepare_frames, usable_entries
+    from sgdapp.policy.config import SGPConfig
+    from sgdapp.policy.errors import EmptyCloudError, PolicyError
+    from sgdapp.policy.inference import Policy
+    from sgdapp.policy.presets import make_config
+    from sgdapp.policy.sgp import observation_cloud
+    from sgdapp.recorder.dataset import Dataset
+    from sgdapp.recorder.reader import EpisodeReader
+
+    ckpt = tmp_path / "ckpt"
+    assert (
+        main(
+            [
+                "train",
+                str(dataset),
+                "--out",
+                str(ckpt),
+                "--preset",
+                "dp3",
+                "--crop",
+                WORKSPACE,
+                "--steps",
+                "2",
+                "--batch",
+                "8",
+                "--points",
+                "64",
+                "--device",
+                "cpu",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "crop [0.22..0.75, -0.42..0.42, 0.001..0.45] m (base frame)" in out
+    cfg = json.loads((ckpt / "config.json").read_text())["sgp"]
+    assert cfg["crop_min"] == [0.22, -0.42, 0.001] and cfg["crop_max"] == [0.75, 0.42, 0.45]
+    # eval and deploy load the policy through from_checkpoint: the crop comes back with it
+    policy = Policy.from_checkpoint(ckpt, device="cpu")
+    assert policy.cfg.sgp.crop_min == (0.22, -0.42, 0.001) and policy.cfg.sgp.crop_max == (0.75, 0.42, 0.45)
+    with EpisodeReader(Dataset.open(dataset).episodes()[0].path) as ep:
+        a = ep.load_arrays()
+    obs = {"depth": a.depth[0], "labels": a.labels[0], "K": a.K, "T_base_camera": a.T_base_camera[0], "h": a.h[0]}
+    assert np.all(np.isfinite(policy.act([obs])))
+    # The same scene seen 0.5 m lower lies below the crop's z = 0.001: act refuses, while the
+    # default +-1 m box would still keep it, so it is the checkpoint's crop that acts here.
+    lowered = np.array(obs["T_base_camera"], np.float64)
+    lowered[2, 3] -= 0.5
+    low = {**obs, "T_base_camera": lowered}
+    with pytest.raises(EmptyCloudError, match="crop") as exc:
+        policy.act([low])
+    assert isinstance(exc.value, PolicyError)
+    default = SGPConfig(frame="base", sampling="uniform", n_points=64, n_objects=2)
+    assert (
+        len(
+            observation_cloud(
+                **{k: low[k] for k in ("depth", "labels", "K", "T_base_camera", "h")},
+                cfg=default,
+                rng=np.random.default_rng(0),
+            ).points
+        )
+        == 64
+    )
+    # two crops never share a point-cloud cache
+    entries = usable_entries(dataset)
+    logs = []
+    other = make_config("dp3")
+    other.sgp.n_points = 64
+    other.sgp.crop_min, other.sgp.crop_max = (0.22, -0.42, 0.0005), (0.75, 0.42, 0.45)
+    prepare_frames(dataset, entries, other, 0, log=logs.append)
+    assert not any("cached" in line for line in logs)
+    same = make_config("dp3")
+    same.sgp.n_points = 64
+    same.sgp.crop_min, same.sgp.crop_max = (0.22, -0.42, 0.001), (0.75, 0.42, 0.45)
+    logs.clear()
+    prepare_frames(dataset, entries, same, 0, log=logs.append)
+    assert any("cached" in line for line in logs)

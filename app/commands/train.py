@@ -13,6 +13,7 @@ DEFAULT_STEPS = 3000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sgdapp.app.arg_types import crop_box
     from sgdapp.policy.presets import DEFAULT_PRESET, DEFAULT_SIZE, METHOD_PRESETS, SIZES
 
     p = subparsers.add_parser(
@@ -41,6 +42,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, help="peak learning rate (default: the trainer's)")
     p.add_argument("--points", type=int, help="points per cloud (default: the size's)")
     p.add_argument("--objects", type=int, help="number of masked objects (default: from the masks)")
+    p.add_argument(
+        "--crop",
+        type=crop_box,
+        metavar="X0,Y0,Z0,X1,Y1,Z1",
+        help="workspace box in the policy's reference frame (metres; relative to the gripper for sgd, "
+        "in the robot base frame for dp3): points outside it are dropped; stored in the checkpoint, so "
+        "eval and deploy crop the same (default: +-1 m about the origin; write --crop=-0.1,... "
+        "when it starts with a minus)",
+    )
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; 1 is faster on a busy machine)")
@@ -62,6 +72,10 @@ def _fmt_time(s: float) -> str:
     m, sec = divmod(int(s), 60)
     h, m = divmod(m, 60)
     return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
+
+
+def _fmt_box(lo, hi) -> str:
+    return "[" + ", ".join(f"{a:g}..{b:g}" for a, b in zip(lo, hi, strict=True)) + "] m"
 
 
 def choose_threads(requested: int | None) -> int | None:
@@ -94,12 +108,15 @@ def run(args: argparse.Namespace) -> int:
         cfg = make_config(args.preset, args.size)
         if args.points:
             cfg.sgp.n_points = args.points
+        if args.crop:
+            cfg.sgp.crop_min, cfg.sgp.crop_max = args.crop
+        cfg.validate()
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
     entries = usable_entries(args.dataset, args.include_incomplete, args.include_failed)
     print(
         f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
-        f"size {args.size}"
+        f"size {args.size}, crop {_fmt_box(cfg.sgp.crop_min, cfg.sgp.crop_max)} ({cfg.sgp.frame} frame)"
     )
     frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
     samples = make_samples(frames, cfg)

@@ -1,0 +1,170 @@
+"""benchmarks/paper_tables.py: the `dp3-crop` variant's plan, train flags, cells and report rows."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def pt():
+    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "benchmarks" / "paper_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["paper_tables"] = module
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("paper_tables", None)
+
+
+BUDGET_ARGS = ("--lr", "5e-4", "--points", "256")
+
+
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    """run_cell sets torch to one thread, process-wide: give the other tests theirs back."""
+    import torch
+
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+def test_main_and_region_plan_dp3_crop_beside_dp3(pt):
+    cells = pt.plan(["main", "region", "camera"], ["pick-place", "shelf-place"], [0], [1.0, 4.0])
+    keys = {c.key for c in cells}
+    for preset in ("sgd", "dp3", "dp3-crop"):
+        assert f"main/pick-place_{preset}_s0_k=1" in keys and f"main/shelf-place_{preset}_s0_k=1" in keys
+        assert f"region/pick-place_{preset}_s0_k=4" in keys
+    assert not any(c.preset == "dp3-crop" for c in cells if c.experiment == "camera")
+    assert not any(c.task == "shelf-place" for c in cells if c.experiment == "region")
+    only = [c for c in cells if c.preset in ["dp3-crop"]]  # what --presets dp3-crop keeps
+    assert sorted(c.key for c in only) == [
+        "main/pick-place_dp3-crop_s0_k=1",
+        "main/shelf-place_dp3-crop_s0_k=1",
+        "region/pick-place_dp3-crop_s0_k=1",
+        "region/pick-place_dp3-crop_s0_k=4",
+    ]
+    budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
+    crop = pt.Cell("main", "push", "dp3-crop", 0, "k=1").path(budget, Path("/r"))
+    plain = pt.Cell("main", "push", "dp3", 0, "k=1").path(budget, Path("/r"))
+    assert crop != plain and crop.parent == plain.parent and "dp3-crop" in crop.name
+
+
+def test_dp3_crop_trains_preset_dp3_with_the_workspace_crop(pt, tmp_path, monkeypatch):
+    from sgdapp.app.arg_types import crop_box
+    from sgdapp.sim.workspace import TABLE_WORKSPACE
+
+    assert pt.train_preset_and_flags("dp3", "push") == ("dp3", ())
+    assert pt.train_preset_and_flags("sgd", "push") == ("sgd", ())
+    preset, flags = pt.train_preset_and_flags("dp3-crop", "push")
+    assert preset == "dp3" and flags == ("--crop=0.22,-0.42,0.001,0.75,0.42,0.45",)
+    lo, hi = crop_box(flags[0].split("=", 1)[1])  # what `sgdapp train` will parse
+    assert lo[:2] == TABLE_WORKSPACE.lo[:2] and hi == TABLE_WORKSPACE.hi
+    assert 0.0 < lo[2] < 0.002  # above the table top, below the goal discs' tops
+    assert pt.train_preset_and_flags("dp3-crop", "sweep-into")[1][0].startswith("--crop=0.22,-0.42,-0.065,")
+
+    runs = []
+    real = pt.Cell("region", "push", "dp3-crop", 0, "k=4").path(pt.Budget(3000, 64, train_args=BUDGET_ARGS))
+    real_before = real.read_text() if real.exists() else None
+    monkeypatch.setattr(pt, "WORK", tmp_path)
+    monkeypatch.setattr(pt, "CELLS", tmp_path / "cells")
+    monkeypatch.setattr(pt, "ensure_demos", lambda task, budget: tmp_path / "data" / task)
+
+    def fake_run(cmd, log):
+        runs.append(cmd)
+        if "train" in cmd:
+            Path(cmd[cmd.index("--out") + 1]).mkdir(parents=True, exist_ok=True)
+        else:
+            report = {
+                "task": "push",
+                "episodes": 2,
+                "successes": 1,
+                "success_rate": 0.5,
+                "ci95_low": 0.1,
+                "ci95_high": 0.9,
+                "seeds": [1, 2],
+                "wall_s": 3.0,
+            }
+            out = Path(cmd[cmd.index("--out") + 1])
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(report))
+
+    monkeypatch.setattr(pt, "_run", fake_run)
+    budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
+    result = pt.run_cell(pt.Cell("region", "push", "dp3-crop", 0, "k=4", region_scale=4.0), budget, 2)
+    train, evaluation = runs
+    assert train[train.index("--preset") + 1] == "dp3"
+    assert train[-5:] == [*BUDGET_ARGS, "--crop=0.22,-0.42,0.001,0.75,0.42,0.45"]
+    ckpt = Path(train[train.index("--out") + 1])
+    assert ckpt.name == "push_dp3-crop_s0_3000x64_lr_5e-4_points_256"
+    assert evaluation[evaluation.index("--ckpt") + 1] == str(ckpt)
+    assert result["variant"] == {"preset": "dp3", "train_flags": ["--crop=0.22,-0.42,0.001,0.75,0.42,0.45"]}
+    cell_file = tmp_path / "cells" / budget.tag / "region" / "push_dp3-crop_s0_k=4.json"
+    assert json.loads(cell_file.read_text()) == json.loads(json.dumps(result))
+    assert (real.read_text() if real.exists() else None) == real_before  # the repository's cells untouched
+    # plain dp3 trains without a crop, into its own checkpoint
+    runs.clear()
+    pt.run_cell(pt.Cell("region", "push", "dp3", 0, "k=4", region_scale=4.0), budget, 2)
+    assert not any(a.startswith("--crop") for a in runs[0])
+    assert Path(runs[0][runs[0].index("--out") + 1]).name == "push_dp3_s0_3000x64_lr_5e-4_points_256"
+
+
+def cell(pt, preset, rate, **extra):
+    return {
+        "cell": {"experiment": "main", "task": "push", "preset": preset, "seed": 0, "setting": "k=1"},
+        "budget": {"steps": 3000, "batch": 64, "demos": 10, "train_args": list(BUDGET_ARGS)},
+        "train_wall_s": 600.0,
+        "episodes": 50,
+        "success_rate": rate,
+        "ci95_low": 0.0,
+        "ci95_high": 1.0,
+        **extra,
+    }
+
+
+def test_the_report_labels_dp3_crop_and_keeps_the_other_rows(pt):
+    plain = [cell(pt, "dp3", 0.28), cell(pt, "sgd", 1.0)]
+    flags = ["--crop=0.22,-0.42,0.001,0.75,0.42,0.45"]
+    crop = cell(pt, "dp3-crop", 0.5, variant={"preset": "dp3", "train_flags": flags})
+    before = pt.markdown(pt.aggregate(plain)).splitlines()
+    after = pt.markdown(pt.aggregate([*plain, crop])).splitlines()
+    assert [line for line in after if "dp3-crop" not in line] == before
+    (row,) = [line for line in after if "dp3-crop" in line]
+    assert row.startswith("| push | dp3-crop: DP3 with a workspace crop (preset dp3, --crop=0.22,-0.42,0.001,")
+    assert "| 50.0 |" in row
+    presets = [line.split(" | ")[1].split(":")[0] for line in after if line.startswith("| push")]
+    assert presets == ["dp3", "dp3-crop", "sgd"]  # beside dp3
+    table = pt.aggregate([*plain, crop])
+    assert [r.get("variant") for r in next(iter(table.values()))] == [None, crop["variant"], None]
+
+
+@pytest.mark.parametrize("task", ["pick-place", "push", "sweep-into", "shelf-place"])
+def test_every_object_lies_in_the_tasks_crop_and_the_table_does_not(pt, task):
+    from sgdapp.policy.pointcloud import backproject
+    from sgdapp.sim.env import SimConfig, SimEnv
+
+    flag = pt.train_preset_and_flags("dp3-crop", task)[1][0]
+    box = np.array([float(v) for v in flag.split("=", 1)[1].split(",")])
+    for k in (1.0, 6.0):
+        env = SimEnv(task, SimConfig(region_scale=k, width=160, height=120))
+        try:
+            for seed in (1_000_000, 1_000_001):
+                o = env.reset(seed)
+                pts, lab = backproject(o.depth, o.K, o.T_base_camera, o.labels.astype(np.int32))
+                inside = np.all((pts >= box[:3]) & (pts <= box[3:]), axis=1)
+                for label in (1, 2):  # the object and its target (disc, hole or shelf)
+                    seen = lab == label
+                    assert seen.sum() > 20, (task, k, label)
+                    assert inside[seen].mean() > 0.95, (task, k, label, inside[seen].mean())
+                table = inside & (lab == 0)
+                if task != "sweep-into":  # its box reaches down into the hole, so the table stays there
+                    assert table.sum() == 0, (task, k, int(table.sum()))
+        finally:
+            env.close()
