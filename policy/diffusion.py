@@ -6,12 +6,17 @@ module only wires them to the network.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from sgdapp.policy.config import PolicyConfig
 from sgdapp.policy.encoder import HEncoder, PointEncoder
 from sgdapp.policy.unet import TemporalUNet
 from torch import nn
+
+Denoise = Callable[[torch.Tensor, list[torch.Tensor]], torch.Tensor]
+"""(noisy actions (B, H, D), per-block FiLM parameters) -> denoised (B, H, D): `TemporalUNet.denoise`."""
 
 
 def _scheduler_kwargs(cfg: PolicyConfig) -> dict:
@@ -68,16 +73,20 @@ class SGDModel(nn.Module):
         return torch.mean((pred - target) ** 2)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """DDIM sampling from noise (drawn from `generator`) -> normalised actions (B, H, D)."""
+    def sample(self, cond: torch.Tensor, generator: torch.Generator, denoise: Denoise | None = None) -> torch.Tensor:
+        """DDIM sampling from noise (drawn from `generator`) -> normalised actions (B, H, D).
+
+        `denoise` replaces `unet.denoise` (same function; e.g. policy/onnx_unet.py's faster one).
+        """
         b, dev = cond.shape[0], cond.device
         shape = (b, self.cfg.horizon, self.cfg.action_dim)
         x = torch.randn(shape, generator=generator, device=generator.device).to(dev)
         sched = self.infer_scheduler
         sched.set_timesteps(self.cfg.diffusion.inference_steps)
         films = self.unet.film_table(sched.timesteps.to(dev), cond)
+        denoise = denoise or self.unet.denoise
         for t, film in zip(sched.timesteps, films, strict=True):
-            out = self.unet.denoise(x, film)
+            out = denoise(x, film)
             x = sched.step(out, t, x).prev_sample
         return x
 

@@ -33,7 +33,7 @@ class Conv1d(nn.Conv1d):
         return self._mm[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if torch.is_grad_enabled():
+        if torch.is_grad_enabled() or torch.onnx.is_in_onnx_export():  # an exported graph keeps the Conv op
             return super().forward(x)
         k, s, p = self.kernel_size[0], self.stride[0], self.padding[0]
         b, n_out = x.shape[0], (x.shape[-1] + 2 * p - k) // s + 1

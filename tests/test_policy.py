@@ -107,6 +107,47 @@ def test_film_table_is_the_per_step_unet():
             assert want.abs().max() > 1e-2
 
 
+def test_onnx_denoiser_is_the_torch_unet_and_falls_back_off_its_shape():
+    """ONNX Runtime's U-Net gives torch's output (batch 1, every DDIM step); other shapes use torch."""
+    pytest.importorskip("onnxruntime")
+    from sgdapp.policy.onnx_unet import OnnxDenoiser
+
+    cfg = tiny()
+    cfg.model.down_dims = (32, 64, 64)  # three levels: down, mid and up blocks, a ConvTranspose
+    m = SGDModel(cfg).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+        fast = OnnxDenoiser(m.unet, cfg.horizon, cfg.action_dim)
+        cond, x = torch.randn(1, 2 * (32 + 32)), torch.randn(1, 4, 4)
+        for films in m.unet.film_table(torch.tensor([99, 50, 0]), cond):
+            want = m.unet.denoise(x, films)
+            torch.testing.assert_close(fast(x, films), want, rtol=1e-5, atol=1e-5)
+            assert want.abs().max() > 1e-2
+        # a whole DDIM chain from the same noise
+        a = m.sample(cond, torch.Generator().manual_seed(3), fast)
+        b = m.sample(cond, torch.Generator().manual_seed(3))
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+        # batch 2 is not the exported shape: the torch path answers
+        cond2, x2 = torch.randn(2, 2 * (32 + 32)), torch.randn(2, 4, 4)
+        films2 = m.unet.film_table(torch.tensor([10]), cond2)[0]
+        torch.testing.assert_close(fast(x2, films2), m.unet.denoise(x2, films2), rtol=0, atol=0)
+
+
+def test_policy_keeps_torch_without_onnxruntime(trained, monkeypatch):
+    """No onnxruntime: the policy still acts (through torch) with the same actions to ~1e-5."""
+    import sys
+
+    out, eps = trained
+    hist = [obs(eps[0], 0), obs(eps[0], 1)]
+    fast = Policy.from_checkpoint(out, device="cpu")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    plain = Policy.from_checkpoint(out, device="cpu")
+    assert plain.denoise is None
+    if fast.denoise is not None:
+        np.testing.assert_allclose(fast.predict(hist), plain.predict(hist), rtol=1e-4, atol=1e-5)
+
+
 def test_horizon_16_and_delta_yaw_shapes():
     cfg = tiny(horizon=16, n_action_steps=8, use_delta_yaw=True)
     m = SGDModel(cfg)
