@@ -1,6 +1,6 @@
-"""The paper's four experiments on the UR5e stand-in, as resumable cells.
+"""The paper's four experiments on the UR5e stand-in (and one of our own: click masks), as resumable cells.
 
-    .venv/bin/python benchmarks/paper_tables.py [--experiments main,ablations,region,camera]
+    .venv/bin/python benchmarks/paper_tables.py [--experiments main,ablations,region,camera,masks]
         [--tasks pick-place,push,sweep-into,shelf-place] [--seeds 0,1,2] [--episodes 50]
         [--steps 3000] [--batch 64] [--workers 2] [--ray ADDRESS] [--report-only]
 
@@ -10,6 +10,8 @@
 3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
    `sgd` against `dp3` and `dp3-crop` (demos always come from k = 1, the "demonstrated region").
 4. camera: six offsets of the camera, `sgd` against `dp3`.
+5. masks: `sgd` with labels from the click segmenter and tracker (`sgdapp eval --masks click`,
+   the first frame clicked once per object, then tracked) instead of the renderer's (k = 1).
 
 `dp3-crop` is not a policy preset but a benchmark variant: preset `dp3` trained with
 `--crop` set to the task's workspace in the base frame (`VARIANTS`), as DP3 crops its cloud;
@@ -121,6 +123,7 @@ class Cell:
     setting: str  # "k=1", "k=4", "camera:tx+8cm", ...
     region_scale: float = 1.0
     camera_offset: tuple[float, ...] = (0.0,) * 6
+    masks: str = "oracle"  # labels from the renderer, or "click": the click segmenter + tracker
 
     @property
     def key(self) -> str:
@@ -161,6 +164,8 @@ def plan(
                         for p in ("sgd", "dp3")
                         for name, off in CAMERA_OFFSETS.items()
                     ]
+                elif exp == "masks":
+                    cells += [Cell(exp, task, "sgd", seed, "masks:click", masks="click")]
     return cells
 
 
@@ -259,6 +264,8 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     offset = ",".join(f"{v:g}" for v in cell.camera_offset)
     # Keyed by what is evaluated, not by the cell: main's and region's k = 1 cells share one run.
     name = f"{cell.task}_k{cell.region_scale:g}_cam{offset}_n{episodes}_s{cell.seed}"
+    if cell.masks != "oracle":
+        name += f"_masks-{cell.masks}"
     out = WORK / "eval" / ckpt.name / f"{name}.json"
     with _locked(WORK / "locks" / f"eval_{ckpt.name}_{name}.lock"):
         if not out.exists():
@@ -277,6 +284,8 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
                     f"--camera-offset={offset}",
                     "--seed",
                     str(cell.seed),
+                    "--masks",
+                    cell.masks,
                     "--out",
                     str(out),
                     "--json",
@@ -465,7 +474,7 @@ def run_ray(cells: list[Cell], budget: Budget, episodes: int, address: str) -> N
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--experiments", default="main,ablations,region,camera")
+    ap.add_argument("--experiments", default="main,ablations,region,camera,masks")
     ap.add_argument("--tasks", default=",".join(ALL_TASKS))
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--episodes", type=int, default=50)

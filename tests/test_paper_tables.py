@@ -168,3 +168,35 @@ def test_every_object_lies_in_the_tasks_crop_and_the_table_does_not(pt, task):
                     assert table.sum() == 0, (task, k, int(table.sum()))
         finally:
             env.close()
+
+
+def test_masks_cell_evaluates_the_sgd_checkpoint_with_click_masks_in_its_own_run(pt, tmp_path, monkeypatch):
+    """The masks experiment reuses main's sgd checkpoint but never its oracle-mask evaluation."""
+    (masks_cell,) = pt.plan(["masks"], ["pick-place"], [0])
+    assert (masks_cell.preset, masks_cell.setting, masks_cell.masks) == ("sgd", "masks:click", "click")
+    assert all(c.masks == "oracle" for c in pt.plan(["main", "region", "camera"], ["pick-place"], [0]))
+    monkeypatch.setattr(pt, "WORK", tmp_path)
+    monkeypatch.setattr(pt, "CELLS", tmp_path / "cells")
+    monkeypatch.setattr(pt, "ensure_demos", lambda task, budget: tmp_path / "data" / task)
+    evals = []
+
+    def fake_run(cmd, log):
+        if "train" in cmd:
+            Path(cmd[cmd.index("--out") + 1]).mkdir(parents=True, exist_ok=True)
+            return
+        evals.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rate = 1.0 if cmd[cmd.index("--masks") + 1] == "click" else 0.0
+        keys = ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
+        values = ("pick-place", 2, int(2 * rate), rate, 0.0, 1.0, [1, 2], 1.0)
+        out.write_text(json.dumps(dict(zip(keys, values, strict=True))))
+
+    monkeypatch.setattr(pt, "_run", fake_run)
+    budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
+    oracle = pt.run_cell(pt.Cell("main", "pick-place", "sgd", 0, "k=1"), budget, 2)
+    click = pt.run_cell(masks_cell, budget, 2)
+    assert [c[c.index("--masks") + 1] for c in evals] == ["oracle", "click"]
+    assert evals[0][evals[0].index("--ckpt") + 1] == evals[1][evals[1].index("--ckpt") + 1]  # one checkpoint
+    assert (oracle["success_rate"], click["success_rate"]) == (0.0, 1.0)  # two evaluations, not one shared
+    assert (tmp_path / "cells" / budget.tag / "masks" / "pick-place_sgd_s0_masks-click.json").exists()
