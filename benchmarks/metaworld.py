@@ -1,7 +1,7 @@
 """The paper's MetaWorld benchmark (Table 1 and its region/camera studies) as resumable cells.
 
     .venv-mw/bin/python benchmarks/metaworld.py [--experiments main,region,camera]
-        [--tasks push,pick-place,coffee-pull] [--seeds 0] [--episodes 20]
+        [--tasks push,pick-place,coffee-pull] [--presets sgd,dp3,dp3-crop] [--seeds 0] [--episodes 20]
         [--steps 1500] [--batch 64] [--train-args '--lr 5e-4 --points 256 --threads 1'] [--report-only]
 
 Set up the environment first: `bash scripts/setup_metaworld.sh` (MetaWorld pins mujoco 3.3.0,
@@ -13,6 +13,13 @@ evaluation seeds disjoint from the demo seeds). Its JSON lands in
 logs stay under `benchmarks/results/work/metaworld/` (not committed). Cells run one at a time:
 CPU training is the bottleneck and two trainings on two cores only slow each other down.
 `--report-only` rebuilds `benchmarks/results/metaworld.{md,json}`.
+
+main and region compare `sgd`, `dp3` and `dp3-crop` (camera: `sgd` and `dp3`). `dp3-crop` is
+paper_tables' `Variant` mechanism with MetaWorld's boxes: preset `dp3` trained with `--crop` set
+to the task's `sgdapp.sim.metaworld.workspace_crop` (MetaWorld world frame; the evidence is beside
+`WORKSPACE_CROP` there, measured by `scripts/metaworld_workspace.py`), as DP3 crops its cloud to
+the workspace. Plain `dp3` keeps the presets' +-1 m box, so table top, walls and part of the
+floor fill most of its farthest-point sample.
 
 This script never imports the `metaworld` package itself (its own file name would shadow it);
 only the subprocesses do.
@@ -29,7 +36,19 @@ from dataclasses import asdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_tables import CAMERA_OFFSETS, Budget, Cell, _locked, _run, machine, write_json_atomic
+from paper_tables import (
+    CAMERA_OFFSETS,
+    Budget,
+    Cell,
+    Variant,
+    _locked,
+    _run,
+    machine,
+    preset_label,
+    train_preset_and_flags,
+    write_json_atomic,
+)
+from sgdapp.sim.metaworld import workspace_crop  # the adapter module; it imports MetaWorld only when used
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -42,7 +61,14 @@ PAPER_TASKS = ("dial-turn", "disassemble", "coffee-pull", "soccer", "sweep-into"
 REGION_TASKS = ("push", "coffee-pull", "pick-place")
 PAPER_MEANS = {"dp3": 48.7, "sgd": 97.6}
 """Table 1 of the paper: mean success (%) over the 11 tasks with 10 demos. Per-task figures are
-not reproduced here (we do not have them verified)."""
+not reproduced here (we do not have them verified). The paper's DP3 crops its cloud to the
+workspace, as our `dp3-crop` does."""
+VARIANTS = {
+    "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True, crop_of=workspace_crop),
+}
+"""paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
+BASELINES = ("sgd", "dp3", "dp3-crop")
+"""What main and region compare (camera: sgd and dp3)."""
 
 
 def sgdapp() -> list[str]:
@@ -56,10 +82,10 @@ def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scal
         for exp in experiments:
             for seed in seeds:
                 if exp == "main":
-                    cells += [Cell(exp, task, p, seed, "k=1") for p in ("sgd", "dp3")]
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in BASELINES]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
-                              for k in region_scales if k != 1.0 for p in ("sgd", "dp3")]
+                              for k in region_scales if k != 1.0 for p in BASELINES]
                 elif exp == "camera" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
                               for name, off in CAMERA_OFFSETS.items() for p in ("sgd", "dp3")]
@@ -93,16 +119,18 @@ def n_labels(task: str) -> int:
 
 
 def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tuple[Path, float, dict]:
+    """`preset` may be a variant name: the checkpoint folder is named after it, so never shared."""
     ckpt = WORK / "ckpt" / f"{task}_{preset}_s{seed}_{budget.tag}"
     log = WORK / "logs" / f"train_{ckpt.name}.log"
+    train_preset, flags = train_preset_and_flags(preset, task, VARIANTS)
     data = ensure_demos(task, budget)
     with _locked(WORK / "locks" / f"{ckpt.name}.lock"):
         stamp = ckpt / "train_wall_s.txt"
         if not stamp.exists():
             t0 = time.perf_counter()
-            _run([*sgdapp(), "train", str(data), "--out", str(ckpt), "--preset", preset, "--steps", str(budget.steps),
-                  "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto", "--headless",
-                  "--objects", str(n_labels(task)), *budget.train_args], log)
+            _run([*sgdapp(), "train", str(data), "--out", str(ckpt), "--preset", train_preset, "--steps",
+                  str(budget.steps), "--batch", str(budget.batch), "--seed", str(seed), "--device", "auto",
+                  "--headless", "--objects", str(n_labels(task)), *budget.train_args, *flags], log)
             stamp.write_text(f"{time.perf_counter() - t0:.1f}\n")
         return ckpt, float(stamp.read_text()), train_stats(log)
 
@@ -120,8 +148,12 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
           "--demos", str(WORK / "data" / cell.task), "--out", str(out)],
          WORK / "logs" / f"eval_{cell.key.replace('/', '_')}.log")
     report = json.loads(out.read_text())
+    variant = {}
+    if cell.preset in VARIANTS:
+        preset, flags = train_preset_and_flags(cell.preset, cell.task, VARIANTS)
+        variant = {"variant": {"preset": preset, "train_flags": list(flags)}}
     result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, **stats,
-              "checkpoint": str(ckpt), "machine": machine(),
+              "checkpoint": str(ckpt), **variant, "machine": machine(),
               **{k: report[k] for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high",
                                         "seeds", "max_steps", "wall_s")}}
     write_json_atomic(path, result)
@@ -150,6 +182,8 @@ def aggregate(results: list[dict]) -> dict:
             "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
             "train_wall_s": [r["train_wall_s"] for r in rs], "steps_per_s": [r.get("steps_per_s") for r in rs],
             "params_M": rs[0].get("params_M"), "budget": rs[0]["budget"], "max_steps": rs[0].get("max_steps"),
+            # a variant's preset and train flags, as its cells recorded them
+            **({"variant": rs[0]["variant"]} if "variant" in rs[0] else {}),
         })
     return table
 
@@ -165,9 +199,16 @@ def markdown(table: dict) -> str:
              f"DP3 {PAPER_MEANS['dp3']}%, the method {PAPER_MEANS['sgd']}%.", "",
              "Not the paper's setting: a 3.6M-parameter network instead of 255M, minutes of CPU training instead "
              "of 3000 epochs, 256 points per cloud, one training seed. Labels are MetaWorld's segmentation render "
-             "(task bodies and the goal marker; robot and scene are background). Both presets keep sgdapp's "
-             "+-1 m crop, so floor points under the table stay in the cloud (DP3 crops them away); at 128x128 the "
-             "puck covers ~6 pixels and the goal marker 1-4.", ""]
+             "(task bodies and the goal marker; robot and scene are background). sgd and dp3 keep sgdapp's "
+             "default +-1 m crop: about the gripper for sgd (its category sampling gives the objects their share "
+             "anyway), in the world frame for dp3, where the table top (25% of corner2's points), the retaining "
+             "walls (12%), table sides (9%) and part of the floor (8%) stay in its farthest-point sample beside "
+             "the robot (32%) and the task objects (0.1% in push and pick-place, at most 9%). dp3-crop is dp3 "
+             "cropped to the workspace, as DP3 does, with a box derived for our frame: `--crop` set to "
+             "`sgdapp.sim.metaworld.workspace_crop(task)` (world frame; x -0.65..0.65, y 0.25..0.975, "
+             "z 0.001..0.45 m for most tasks: no floor, table top or walls, every hand and finger point, 5-8% of "
+             "the arm; the row shows each task's box). At 128x128 the puck covers ~6 pixels and the goal "
+             "marker 1-4.", ""]
     for exp, rows in table.items():
         params = rows[0].get("params_M")
         extras = sorted({" ".join(r["budget"].get("train_args", [])) for r in rows})
@@ -182,17 +223,19 @@ def markdown(table: dict) -> str:
             train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
             rates = [s for s in r["steps_per_s"] if s]
             sps = f"{sum(rates) / len(rates):.2f}" if rates else "?"
-            lines.append(f"| {r['task']} | {r['preset']} | {r['setting']} | {100 * r['mean_success']:.1f} | {succ} | "
+            lines.append(f"| {r['task']} | {preset_label(r, VARIANTS)} | {r['setting']} | "
+                         f"{100 * r['mean_success']:.1f} | {succ} | "
                          f"{ci} | {r['seeds']} | {r['budget']['steps']} x {r['budget']['batch']} | {train_min:.1f} "
                          f"| {sps} |")
         lines.append("")
         if exp == "main":
-            for preset in ("sgd", "dp3"):
+            for preset in BASELINES:
                 rs = [r for r in rows if r["preset"] == preset]
                 if rs:
                     mean = 100 * sum(r["mean_success"] for r in rs) / len(rs)
-                    lines.append(f"- {preset}: mean {mean:.1f}% over {len(rs)} of 11 tasks "
-                                 f"(paper: {PAPER_MEANS[preset]}% over all 11).")
+                    paper = (f"paper: {PAPER_MEANS[preset]}% over all 11" if preset in PAPER_MEANS else
+                             f"the paper's DP3, which crops: {PAPER_MEANS['dp3']}% over all 11")
+                    lines.append(f"- {preset}: mean {mean:.1f}% over {len(rs)} of 11 tasks ({paper}).")
             lines.append("")
     return "\n".join(lines)
 
@@ -221,7 +264,8 @@ def main() -> None:
     ap.add_argument("--train-args", default="--lr 5e-4 --points 256 --threads 1",
                     help="extra sgdapp train flags (default %(default)r)")
     ap.add_argument("--region-scales", default="2,4,6")
-    ap.add_argument("--presets", default="sgd,dp3", help="run only these presets' cells")
+    ap.add_argument("--presets", default=",".join(BASELINES),
+                    help="run only these presets' (or variants') cells (default %(default)s)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
     if not args.report_only:

@@ -38,6 +38,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -77,12 +78,15 @@ class Variant:
 
     preset: str
     label: str
-    crop_by_task: bool = False  # adds --crop with TASK_CROPS.get(task, WORKSPACE_CROP)
+    crop_by_task: bool = False  # adds --crop with the task's box: crop_of(task), by default the stand-in's
+    crop_of: Callable[[str], Sequence[float]] | None = None
+    """Task -> workspace box for another benchmark's scene (MetaWorld's `workspace_crop`); None:
+    this module's TASK_CROPS.get(task, WORKSPACE_CROP)."""
 
     def train_flags(self, task: str) -> tuple[str, ...]:
         if not self.crop_by_task:
             return ()
-        box = TASK_CROPS.get(task, WORKSPACE_CROP)
+        box = self.crop_of(task) if self.crop_of is not None else TASK_CROPS.get(task, WORKSPACE_CROP)
         return (f"--crop={','.join(f'{v:g}' for v in box)}",)
 
 
@@ -94,9 +98,12 @@ BASELINES = ("sgd", "dp3", "dp3-crop")
 """What main and region compare."""
 
 
-def train_preset_and_flags(name: str, task: str) -> tuple[str, tuple[str, ...]]:
-    """The `--preset` and extra `sgdapp train` flags behind a cell's preset (or variant) name."""
-    variant = VARIANTS.get(name)
+def train_preset_and_flags(
+    name: str, task: str, variants: Mapping[str, Variant] | None = None
+) -> tuple[str, tuple[str, ...]]:
+    """The `--preset` and extra `sgdapp train` flags behind a cell's preset (or variant) name;
+    `variants` is another benchmark's table (default: this module's VARIANTS)."""
+    variant = (VARIANTS if variants is None else variants).get(name)
     return (variant.preset, variant.train_flags(task)) if variant else (name, ())
 
 
@@ -353,16 +360,18 @@ def aggregate(results: list[dict]) -> dict:
     return table
 
 
-def preset_label(row: dict) -> str:
-    """A plain preset as itself; a variant says what it is, e.g. `dp3-crop` with its crop box."""
+def preset_label(row: dict, variants: Mapping[str, Variant] | None = None) -> str:
+    """A plain preset as itself; a variant says what it is, e.g. `dp3-crop` with its crop box
+    (`variants`: another benchmark's table, default this module's VARIANTS)."""
+    variants = VARIANTS if variants is None else variants
     name = row["preset"]
-    if name not in VARIANTS and "variant" not in row:
+    if name not in variants and "variant" not in row:
         return name
-    label = VARIANTS[name].label if name in VARIANTS else "variant"
+    label = variants[name].label if name in variants else "variant"
     recorded = row.get("variant") or {}
     preset, flags = recorded.get("preset"), recorded.get("train_flags")
     if preset is None:
-        preset, flags = train_preset_and_flags(name, row["task"])
+        preset, flags = train_preset_and_flags(name, row["task"], variants)
     return f"{name}: {label} (preset {preset}{', ' if flags else ''}{' '.join(flags)})"
 
 

@@ -69,6 +69,56 @@ TASKS: dict[str, TaskSpec] = {
 opaque site (a 2 cm sphere); it is rendered, as in DP3's point clouds, and labelled as a task
 object where no labelled body already fixes the goal (the shelf, the soccer goal, the dial)."""
 
+WORKSPACE_CROP = (-0.65, 0.25, 0.001, 0.65, 0.975, 0.45)
+"""DP3-style workspace crop for `sgdapp train --crop` with preset dp3 (base = MetaWorld world
+frame, metres: x0, y0, z0, x1, y1, z1). Measured with `scripts/metaworld_workspace.py` (reset
+seeds 0-5 at k = 1 and 4, plus whole scripted-expert episodes, corner2 at 128x128):
+
+* The table top is the plane z = 0 (`tablelink` at y = 0.6, a 1.4 x 0.8 m box; in view x -0.68..0.70,
+  y 0.20..0.98). Its back-projected points inside the box's xy lie at |z| < 1e-5 (median 1.2e-7),
+  also with the camera moved 5 cm or turned 10 deg, so z0 = 1 mm drops all of them; objects
+  and goal markers lose at most their lowest 1 mm rim (1-4 points of ~40-3000).
+* The floor is at z = -0.913: 21% of the points; the table top 25%; the 12 cm retaining walls
+  (x = +-0.68..0.70, y = 0.20..0.22 and 0.98..1.00) 12%; other scene (table sides) 9%; the robot
+  32%, of which the hand and fingers 0.2%; task objects 0.1% (push, pick-place: the puck is
+  ~6 px, the goal marker ~4) to 9% (shelf-place). The box keeps none of the floor, table top or walls.
+* Objects and goals over the 11 tasks, k up to 4: x -0.21..0.47 (the soccer goal and the shelf
+  reach -0.21, stick-pull's goal 0.47), y 0.44..0.99 (the coffee machine's back overhangs the
+  table's edge to 1.09), z up to 0.37 (coffee machine; pick-place goals up to 0.30, stick-pull's
+  thermos 0.33). The scripted experts' hand and fingers stay in x -0.16..0.51, y 0.35..0.91,
+  z up to 0.34 (0.55 in disassemble, 0.57 in shelf-place); the hand reaches ~0.1 m above the TCP.
+* So: x +-0.65 and y 0.25..0.975 sit just inside the walls, z1 = 0.45 leaves 0.1 m above the
+  highest hand of the eight low tasks (pick-place's goals reach z 0.30). The box keeps 100% of
+  the hand's and fingers' points in every expert frame, 5-8% of the arm's (its wrist; 14% in the
+  two tall tasks), 98-100% of each object's and goal's (the rest is the lowest 1 mm), except
+  coffee-pull's coffee machine (78-83%: its back, y > 0.975, past the far wall; taking it in
+  would add the 1.4 m far wall, which a farthest-point sample spreads over, for a fixture that
+  sits 0.22 m behind the mug anyway).
+"""
+TASK_CROPS: dict[str, tuple[float, float, float, float, float, float]] = {
+    # tall: the nut is lifted to z 0.48 and the hand to 0.55
+    "disassemble": (-0.65, 0.25, 0.001, 0.65, 0.975, 0.65),
+    # tall: the shelf's top is at z 0.66 (its goal at 0.30)
+    "shelf-place": (-0.65, 0.25, 0.001, 0.65, 0.975, 0.7),
+    # the table with a hole (no retaining walls): its top is at z = 0.05, the hole (x +-0.08,
+    # y 0.76..0.92) has its floor at -0.05 and the goal marker inside it (sweep-into: z 0.02,
+    # fixed; hand-insert: z -0.02, x +-0.04, y 0.83..0.87). z0 = -0.045 keeps the marker and the
+    # hole's sides and drops its floor, so the table top stays (an axis-aligned box cannot keep a
+    # marker below the top without it); the xy is tightened to the objects' region at k <= 4
+    # (|x| < 0.15, y 0.54..0.71) and the hand's path (|x| < 0.08, y 0.55..0.91), which keeps 16%
+    # of the table top's points (instead of ~70%) and all of the objects', goal's and hand's.
+    "sweep-into": (-0.25, 0.45, -0.045, 0.25, 0.95, 0.45),
+    "hand-insert": (-0.25, 0.45, -0.045, 0.25, 0.95, 0.45),
+}
+"""Tasks that need their own box (see WORKSPACE_CROP for the evidence)."""
+
+
+def workspace_crop(task: str) -> tuple[float, float, float, float, float, float]:
+    """The DP3-style workspace box of a task, in the base (MetaWorld world) frame."""
+    if task not in TASKS:
+        raise ValueError(f"unknown MetaWorld task {task!r}; choose from {', '.join(TASKS)}")
+    return TASK_CROPS.get(task, WORKSPACE_CROP)
+
 
 def site_labels(model, spec: TaskSpec) -> np.ndarray:
     """Per-site labels: goal sites after the bodies, the robot's own markers ROBOT_LABEL, else 0."""

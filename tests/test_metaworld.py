@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,3 +211,148 @@ def test_demos_train_and_evaluate_on_disjoint_seeds(demos, checkpoint):
     assert 0.0 <= rep.ci95_low <= rep.success_rate <= rep.ci95_high <= 1.0
     with pytest.raises(ValueError):
         evaluate(checkpoint, "push", episodes=1, config=MetaWorldConfig(max_steps=2), demo_seeds=rep.seeds)
+
+
+def in_box(pts: np.ndarray, box) -> np.ndarray:
+    box = np.asarray(box, np.float32)
+    return np.all((pts >= box[:3]) & (pts <= box[3:]), axis=1)
+
+
+def hand_points(env: MetaWorldEnv, pts: np.ndarray, lab: np.ndarray) -> np.ndarray:
+    """Robot points on the hand and fingers (inside their geoms' bounding spheres, from MuJoCo's poses)."""
+    hand = geoms_of(env, subtree_bodies(env.model, env.model.body("hand").id))
+    robot = lab == ROBOT_LABEL
+    on_hand = np.zeros(len(pts), bool)
+    on_hand[robot] = distance_to_geoms(env, pts[robot], hand) == 0.0
+    return on_hand
+
+
+def table_top_and_floor(env: MetaWorldEnv) -> tuple[float, float]:
+    """z of the table top (the highest face of `tablelink`'s boxes) and of the floor plane, from the model."""
+    m, d = env.model, env.data
+    body = m.body("tablelink").id
+    top = max(d.geom_xpos[g][2] + m.geom_size[g][2] for g in range(m.ngeom)
+              if m.geom_bodyid[g] == body and m.geom_type[g] == 6)  # boxes
+    return float(top), float(d.geom("floor").xpos[2])
+
+
+@pytest.mark.parametrize("task", ["push", "pick-place"])
+def test_the_workspace_crop_keeps_objects_goal_and_hand_and_drops_floor_and_table(task):
+    from sgdapp.sim.metaworld import TASK_CROPS, WORKSPACE_CROP, workspace_crop
+
+    box = workspace_crop(task)
+    assert box == WORKSPACE_CROP and task not in TASK_CROPS
+    spec = TASKS[task]
+    for k in (1.0, 4.0):
+        env = MetaWorldEnv(task, MetaWorldConfig(region_scale=k))
+        try:
+            top, floor_z = table_top_and_floor(env)
+            assert top == pytest.approx(0.0, abs=1e-9) and floor_z < -0.9
+            for seed in (1_000_000, 1_000_001, 1_000_002):
+                obs = env.reset(seed)
+                pts, lab = backproject(obs.depth, obs.K, obs.T_base_camera, obs.labels, 0.05, 3.0)
+                inside = in_box(pts, box)
+                for label in range(1, spec.n_labels + 1):  # the object, then its goal marker
+                    seen = lab == label
+                    assert seen.sum() >= 1, (task, k, seed, label)
+                    # all of it but, at most, the lowest millimetre of the puck's rim
+                    assert inside[seen].mean() >= 0.8 and (inside[seen] | (pts[seen, 2] < 0.0011)).all()
+                floor = (lab == 0) & (np.abs(pts[:, 2] - floor_z) < 0.01)
+                table = (lab == 0) & (np.abs(pts[:, 2] - top) < 1e-4)
+                assert floor.sum() > 1000 and table.sum() > 1000  # both fill much of corner2's view
+                assert not inside[floor].any() and not inside[table].any()
+                assert not inside[lab == 0].any()  # nor the walls or anything else of the scene
+                hand = hand_points(env, pts, lab)
+                assert hand.sum() >= 5 and inside[hand].all()
+                assert inside.sum() < 0.05 * len(pts)  # what is left is the task and the hand (and a bit of arm)
+        finally:
+            env.close()
+
+
+def test_the_workspace_crop_follows_the_carried_object_and_the_hand():
+    from sgdapp.sim.metaworld import workspace_crop
+
+    env = MetaWorldEnv("pick-place")
+    try:
+        box = workspace_crop("pick-place")
+        seed = 1_000_003
+        obs = env.reset(seed)
+        while env.object_positions()["goal"][2] < 0.15:  # a goal high in the air (its z is 0.05..0.30)
+            seed += 1
+            obs = env.reset(seed)
+        lifted = 0.0
+        while not env.done and not env.success:
+            pts, lab = backproject(obs.depth, obs.K, obs.T_base_camera, obs.labels, 0.05, 3.0)
+            inside = in_box(pts, box)
+            obj = lab == 1
+            assert (inside[obj] | (pts[obj, 2] < 0.0011)).all()
+            assert inside[hand_points(env, pts, lab)].all()
+            lifted = max(lifted, float(env.object_positions()["obj"][2]))
+            obs, _ = env.step(env.expert_action())
+        assert env.success and lifted > 0.1  # it was carried up to the goal inside the box
+    finally:
+        env.close()
+
+
+def test_the_table_with_a_hole_keeps_the_goal_marker_below_its_top():
+    from sgdapp.sim.metaworld import workspace_crop
+
+    env = MetaWorldEnv("hand-insert")
+    try:
+        top, _ = table_top_and_floor(env)
+        box = workspace_crop("hand-insert")
+        obs = env.reset(1_000_000)
+        pts, lab = backproject(obs.depth, obs.K, obs.T_base_camera, obs.labels, 0.05, 3.0)
+        inside = in_box(pts, box)
+        goal = lab == 2
+        assert top == pytest.approx(0.05) and goal.any() and (pts[goal, 2] < top).all() and inside[goal].all()
+        assert inside[lab == 1].all()
+        floor = (lab == 0) & (pts[:, 2] < -0.85)
+        hole_floor = (lab == 0) & (np.abs(pts[:, 2] + 0.05) < 1e-4)
+        assert floor.any() and not inside[floor].any() and not inside[hole_floor].any()
+    finally:
+        env.close()
+
+
+@pytest.fixture
+def bench(monkeypatch):
+    """benchmarks/metaworld.py under another name (its own would shadow the metaworld package)."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.setattr(sys, "path", list(sys.path))  # it puts benchmarks/ first: undone afterwards
+    for name in ("paper_tables", "mw_bench"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    spec = importlib.util.spec_from_file_location("mw_bench", root / "benchmarks" / "metaworld.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "mw_bench", module)
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("paper_tables", None)
+
+
+def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
+    from sgdapp.app.arg_types import crop_box
+    from sgdapp.sim.metaworld import workspace_crop
+
+    keys = {c.key for c in bench.plan(["main", "region", "camera"], ["push", "hand-insert"], [0], [4.0])}
+    assert {"main/push_dp3-crop_s0_k=1", "main/hand-insert_dp3-crop_s0_k=1", "region/push_dp3-crop_s0_k=4"} <= keys
+    assert {"main/push_dp3_s0_k=1", "main/push_sgd_s0_k=1", "region/push_dp3_s0_k=4"} <= keys
+    assert not any("dp3-crop" in k for k in keys if k.startswith("camera/"))
+    for task in ("push", "hand-insert", "shelf-place"):
+        preset, flags = bench.train_preset_and_flags("dp3-crop", task, bench.VARIANTS)
+        lo, hi = crop_box(flags[0].split("=", 1)[1])  # what `sgdapp train` parses
+        assert preset == "dp3" and len(flags) == 1 and (*lo, *hi) == workspace_crop(task)
+    assert bench.train_preset_and_flags("dp3", "push", bench.VARIANTS) == ("dp3", ())
+    # the stand-in's own dp3-crop keeps its box
+    stand_in = sys.modules["paper_tables"]  # the module benchmarks/metaworld.py reuses
+    assert stand_in.train_preset_and_flags("dp3-crop", "push")[1] == ("--crop=0.22,-0.42,0.001,0.75,0.42,0.45",)
+    row = {"task": "push", "preset": "dp3-crop", "setting": "k=1", "seeds": [0], "episodes_per_seed": 20,
+           "successes": [5], "mean_success": 0.25, "per_seed": [0.25], "ci95_per_seed": [[0.1, 0.5]],
+           "train_wall_s": [60.0], "steps_per_s": [4.0], "params_M": 3.62, "max_steps": 200,
+           "budget": {"steps": 1500, "batch": 64, "train_args": ["--lr", "5e-4"]}}
+    plain = {**row, "preset": "dp3", "successes": [1], "mean_success": 0.05, "per_seed": [0.05]}
+    md = bench.markdown({"main": [plain, row]})
+    assert "| push | dp3 | k=1 | 5.0 | 1/20 |" in md
+    assert "| push | dp3-crop: DP3 with a workspace crop (preset dp3, --crop=-0.65,0.25,0.001,0.65,0.975,0.45) |" in md
+    assert "- dp3-crop: mean 25.0% over 1 of 11 tasks (the paper's DP3, which crops: 48.7% over all 11)." in md
