@@ -6,7 +6,7 @@
 
 1. main: success with 10 demos, presets `sgd` and `dp3`, and `dp3-crop`, every task (k = 1,
    nominal camera).
-2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1).
+2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1 and k = 4).
 3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
    `sgd` against `dp3` and `dp3-crop` (demos always come from k = 1, the "demonstrated region").
 4. camera: six offsets of the camera, `sgd` against `dp3`.
@@ -94,6 +94,9 @@ VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True),
 }
 """Names that cells, checkpoints and tables use like presets, each mapped to a preset and flags."""
+ABLATIONS = ("no-cat", "base-frame", "no-aug")
+ABLATION_SCALES = (1, 4)
+"""The paper's single ablations, at k = 1 and k = 4 (inside and outside the demonstrated region)."""
 BASELINES = ("sgd", "dp3", "dp3-crop")
 """What main and region compare."""
 
@@ -157,8 +160,12 @@ def plan(
             for seed in seeds:
                 if exp == "main":
                     cells += [Cell(exp, task, p, seed, "k=1") for p in BASELINES]
-                elif exp == "ablations":
-                    cells += [Cell(exp, task, p, seed, "k=1") for p in ("no-cat", "base-frame", "no-aug")]
+                elif exp == "ablations":  # k = 4 too: outside the demonstrated region is where the parts matter
+                    cells += [
+                        Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
+                        for p in ABLATIONS
+                        for k in ABLATION_SCALES
+                    ]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [
                         Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))

@@ -200,3 +200,14 @@ def test_masks_cell_evaluates_the_sgd_checkpoint_with_click_masks_in_its_own_run
     assert evals[0][evals[0].index("--ckpt") + 1] == evals[1][evals[1].index("--ckpt") + 1]  # one checkpoint
     assert (oracle["success_rate"], click["success_rate"]) == (0.0, 1.0)  # two evaluations, not one shared
     assert (tmp_path / "cells" / budget.tag / "masks" / "pick-place_sgd_s0_masks-click.json").exists()
+
+
+def test_ablations_run_inside_and_outside_the_demonstrated_region(pt):
+    cells = pt.plan(["ablations"], ["pick-place"], [0])
+    assert sorted((c.preset, c.setting, c.region_scale) for c in cells) == [
+        (p, f"k={k}", float(k)) for p in sorted(("no-cat", "base-frame", "no-aug")) for k in (1, 4)
+    ]
+    # the k = 1 cells keep the names of the cells already on disk
+    assert {c.key for c in cells if c.region_scale == 1} == {
+        f"ablations/pick-place_{p}_s0_k=1" for p in ("no-cat", "base-frame", "no-aug")
+    }
