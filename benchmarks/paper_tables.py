@@ -9,7 +9,7 @@
 2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1 and k = 4).
 3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
    `sgd` against `dp3` and `dp3-crop` (demos always come from k = 1, the "demonstrated region").
-4. camera: six offsets of the camera, `sgd` against `dp3`.
+4. camera: six offsets of the camera, `sgd` against `dp3` and `dp3-crop`.
 5. masks: `sgd` with labels from the click segmenter and tracker (`sgdapp eval --masks click`,
    the first frame clicked once per object, then tracked) instead of the renderer's (k = 1).
 
@@ -175,7 +175,7 @@ def plan(
                 elif exp == "camera":
                     cells += [
                         Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
-                        for p in ("sgd", "dp3")
+                        for p in BASELINES
                         for name, off in CAMERA_OFFSETS.items()
                     ]
                 elif exp == "masks":

@@ -36,15 +36,15 @@ def keep_torch_threads():
     torch.set_num_threads(before)
 
 
-def test_main_and_region_plan_dp3_crop_beside_dp3(pt):
+def test_main_region_and_camera_plan_dp3_crop_beside_dp3(pt):
     cells = pt.plan(["main", "region", "camera"], ["pick-place", "shelf-place"], [0], [1.0, 4.0])
     keys = {c.key for c in cells}
     for preset in ("sgd", "dp3", "dp3-crop"):
         assert f"main/pick-place_{preset}_s0_k=1" in keys and f"main/shelf-place_{preset}_s0_k=1" in keys
         assert f"region/pick-place_{preset}_s0_k=4" in keys
-    assert not any(c.preset == "dp3-crop" for c in cells if c.experiment == "camera")
+        assert f"camera/pick-place_{preset}_s0_camera-tx+8cm" in keys
     assert not any(c.task == "shelf-place" for c in cells if c.experiment == "region")
-    only = [c for c in cells if c.preset in ["dp3-crop"]]  # what --presets dp3-crop keeps
+    only = [c for c in cells if c.preset in ["dp3-crop"] and c.experiment != "camera"]  # --presets dp3-crop
     assert sorted(c.key for c in only) == [
         "main/pick-place_dp3-crop_s0_k=1",
         "main/shelf-place_dp3-crop_s0_k=1",
