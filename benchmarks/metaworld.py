@@ -208,7 +208,9 @@ def markdown(table: dict) -> str:
              "`sgdapp.sim.metaworld.workspace_crop(task)` (world frame; x -0.65..0.65, y 0.25..0.975, "
              "z 0.001..0.45 m for most tasks: no floor, table top or walls, every hand and finger point, 5-8% of "
              "the arm; the row shows each task's box). At 128x128 the puck covers ~6 pixels and the goal "
-             "marker 1-4.", ""]
+             "marker 1-4; dp3's 2-pixel stride (`SGPConfig.pixel_stride`) thins every pixel under uniform "
+             "sampling, so dp3-crop's push cloud holds ~22 distinct points (0-1 on the puck, 0-1 on the goal; "
+             "~94 at full resolution), repeated up to 256.", ""]
     for exp, rows in table.items():
         params = rows[0].get("params_M")
         extras = sorted({" ".join(r["budget"].get("train_args", [])) for r in rows})
