@@ -84,6 +84,12 @@ def count_objects(arrays: dict[str, Any], robot_label: int) -> int:
     return int(values.max()) if len(values) else 0
 
 
+def crop_text(cfg: PolicyConfig) -> str:
+    """The SGP workspace box as the user reads it: '[x0..x1, y0..y1, z0..z1] m (FRAME frame)'."""
+    box = ", ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(cfg.sgp.crop_min, cfg.sgp.crop_max, strict=True))
+    return f"[{box}] m ({cfg.sgp.frame} frame)"
+
+
 def prepare_frames(
     dataset: str | Path,
     entries: list,
@@ -121,8 +127,7 @@ def prepare_frames(
     try:
         frames = build_frames(episodes(), cfg, seed=seed, progress=progress)
     except EmptyCloudError as exc:
-        box = ", ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(cfg.sgp.crop_min, cfg.sgp.crop_max, strict=True))
-        raise CliError(f"{exc}; the crop (--crop) is x, y, z = {box} m in the {cfg.sgp.frame} frame") from exc
+        raise CliError(f"{exc}; the crop (--crop) is {crop_text(cfg)}") from exc
     except ValueError as exc:  # PolicyInputError and friends
         raise CliError(str(exc)) from exc
     try:

@@ -110,9 +110,9 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the U-Net in torch
     lat, lat_torch, cpu, cpu_torch = [], [], [], []
     for _ in range(reps):  # interleaved, so load changes hit both alike
-        lat += _timed(lambda: policy.act([obs, obs]), 1, warmup=1 if lat else 3)
+        lat += _timed(lambda: policy.act([obs, obs]), 1, warmup=0 if lat else 3)
         cpu += CPU_TIMES
-        lat_torch += _timed(lambda: plain.act([obs, obs]), 1, warmup=1 if lat_torch else 3)
+        lat_torch += _timed(lambda: plain.act([obs, obs]), 1, warmup=0 if lat_torch else 3)
         cpu_torch += CPU_TIMES
     rng = np.random.default_rng(0)
     sgp = _timed(lambda: observation_cloud(depth, labels, K, T, obs["h"], cfg.sgp, rng), reps * 3, warmup=3)

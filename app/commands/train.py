@@ -74,10 +74,6 @@ def _fmt_time(s: float) -> str:
     return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
 
 
-def _fmt_box(lo, hi) -> str:
-    return "[" + ", ".join(f"{a:g}..{b:g}" for a, b in zip(lo, hi, strict=True)) + "] m"
-
-
 def choose_threads(requested: int | None) -> int | None:
     """All cores, unless the machine is already busy: then torch's threads wait on each other
     and one thread was measured 10-17x faster than two on a loaded 2-core machine."""
@@ -92,7 +88,7 @@ def choose_threads(requested: int | None) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sgdapp.app.training import prepare_frames, usable_entries
+    from sgdapp.app.training import crop_text, prepare_frames, usable_entries
     from sgdapp.policy.config import ConfigError
     from sgdapp.policy.data import make_samples
     from sgdapp.policy.diffusion import count_parameters
@@ -116,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     entries = usable_entries(args.dataset, args.include_incomplete, args.include_failed)
     print(
         f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
-        f"size {args.size}, crop {_fmt_box(cfg.sgp.crop_min, cfg.sgp.crop_max)} ({cfg.sgp.frame} frame)"
+        f"size {args.size}, crop {crop_text(cfg)}"
     )
     frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
     samples = make_samples(frames, cfg)
