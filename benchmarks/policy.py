@@ -106,8 +106,8 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     norm = Normalizer(MinMax(-np.ones(9, np.float32), np.ones(9, np.float32)),
                       MinMax(-np.ones(4, np.float32), np.ones(4, np.float32)))
     model = SGDModel(cfg)
-    policy = Policy(cfg, model, norm, torch.device("cpu"))  # the U-Net through ONNX Runtime where present
-    plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the U-Net in torch
+    policy = Policy(cfg, model, norm, torch.device("cpu"))  # the DDIM chain through ONNX Runtime where present
+    plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the same chain in torch
     lat, lat_torch, cpu, cpu_torch = [], [], [], []
     for _ in range(reps):  # interleaved, so load changes hit both alike
         lat += _timed(lambda: policy.act([obs, obs]), 1, warmup=0 if lat else 3)
@@ -122,7 +122,7 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     q.put({
         "kind": "infer", "size": size, "points": points, "threads": threads,
         "act_median_ms": 1000 * statistics.median(lat), "act_p95_ms": 1000 * lat_sorted[int(0.95 * (len(lat) - 1))],
-        "onnx": policy.denoise is not None, "act_torch_median_ms": 1000 * statistics.median(lat_torch),
+        "onnx": policy.sampler is not None, "act_torch_median_ms": 1000 * statistics.median(lat_torch),
         "act_cpu_median_ms": 1000 * statistics.median(cpu),
         "act_torch_cpu_median_ms": 1000 * statistics.median(cpu_torch),
         "sgp_category_median_ms": 1000 * statistics.median(sgp), "sgp_uniform_median_ms": 1000 * statistics.median(fps),
@@ -173,7 +173,7 @@ def main() -> None:
                   f"{1 / r['step_median_s']:8.2f} {ms['winners_min_s']:6.0f}ms {ms['unet_fwd_bwd_min_s']:5.0f}ms "
                   f"{r['peak_rss_MB']:7.0f}MB")
     print("\ninference (act: 2 observations -> SGP -> 10 DDIM steps, batch 1; SGP on 240x320)")
-    print("act: the U-Net through ONNX Runtime (onnx = yes) as deployed; torch: the same model in torch;")
+    print("act: the DDIM chain through ONNX Runtime (onnx = yes) as deployed; torch: the same model in torch;")
     print("wall and CPU-time medians (with one thread, CPU time is the load-robust cost)")
     print(f"{'size':6} {'points':>6} {'thr':>3} {'onnx':>4} {'act med':>8} {'act p95':>8} {'act cpu':>8} "
           f"{'torch med':>9} {'torch cpu':>9} {'ratio':>6} {'SGP cat':>8} {'SGP fps':>8}")

@@ -15,8 +15,8 @@ from sgdapp.policy.encoder import HEncoder, PointEncoder
 from sgdapp.policy.unet import TemporalUNet
 from torch import nn
 
-Denoise = Callable[[torch.Tensor, list[torch.Tensor]], torch.Tensor]
-"""(noisy actions (B, H, D), per-block FiLM parameters) -> denoised (B, H, D): `TemporalUNet.denoise`."""
+Sampler = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""(initial noise (B, H, D), condition (B, C)) -> normalised actions (B, H, D): `SGDModel.ddim`."""
 
 
 def _scheduler_kwargs(cfg: PolicyConfig) -> dict:
@@ -42,8 +42,10 @@ class SGDModel(nn.Module):
         m = cfg.model
         self.points = PointEncoder(cfg.sgp.n_categories, m.encoder_dims, m.encoder_out, m.encoder_layernorm)
         self.h = HEncoder(cfg.h_dim, m.h_dims)
-        cond_dim = cfg.n_obs_steps * (m.encoder_out + m.h_dims[-1])
-        self.unet = TemporalUNet(cfg.action_dim, cond_dim, m.down_dims, m.kernel_size, m.n_groups, m.step_embed_dim)
+        self.cond_dim = cfg.n_obs_steps * (m.encoder_out + m.h_dims[-1])
+        self.unet = TemporalUNet(
+            cfg.action_dim, self.cond_dim, m.down_dims, m.kernel_size, m.n_groups, m.step_embed_dim
+        )
         self.train_scheduler = DDPMScheduler(**_scheduler_kwargs(cfg))
         self.infer_scheduler = DDIMScheduler(**_scheduler_kwargs(cfg), set_alpha_to_one=True)
 
@@ -73,21 +75,24 @@ class SGDModel(nn.Module):
         return torch.mean((pred - target) ** 2)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, generator: torch.Generator, denoise: Denoise | None = None) -> torch.Tensor:
+    def sample(self, cond: torch.Tensor, generator: torch.Generator, sampler: Sampler | None = None) -> torch.Tensor:
         """DDIM sampling from noise (drawn from `generator`) -> normalised actions (B, H, D).
 
-        `denoise` replaces `unet.denoise` (same function; e.g. policy/onnx_unet.py's faster one).
+        `sampler` replaces `self.ddim` (same function; e.g. policy/onnx_sampler.py's faster one).
         """
-        b, dev = cond.shape[0], cond.device
-        shape = (b, self.cfg.horizon, self.cfg.action_dim)
-        x = torch.randn(shape, generator=generator, device=generator.device).to(dev)
+        shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
+        noise = torch.randn(shape, generator=generator, device=generator.device).to(cond.device)
+        return (sampler or self.ddim)(noise, cond)
+
+    @torch.no_grad()
+    def ddim(self, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The DDIM chain (eta = 0) from given noise: a pure function of its inputs, so it exports whole."""
         sched = self.infer_scheduler
         sched.set_timesteps(self.cfg.diffusion.inference_steps)
-        films = self.unet.film_table(sched.timesteps.to(dev), cond)
-        denoise = denoise or self.unet.denoise
+        films = self.unet.film_table(sched.timesteps.to(cond.device), cond)
+        x = noise
         for t, film in zip(sched.timesteps, films, strict=True):
-            out = denoise(x, film)
-            x = sched.step(out, t, x).prev_sample
+            x = sched.step(self.unet.denoise(x, film), t, x).prev_sample
         return x
 
 

@@ -14,10 +14,10 @@ import numpy as np
 import torch
 from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.config import PolicyConfig
-from sgdapp.policy.diffusion import Denoise, SGDModel
+from sgdapp.policy.diffusion import Sampler, SGDModel
 from sgdapp.policy.errors import PolicyError, PolicyInputError
 from sgdapp.policy.normalizer import Normalizer
-from sgdapp.policy.onnx_unet import onnx_denoiser
+from sgdapp.policy.onnx_sampler import onnx_sampler
 from sgdapp.policy.sgp import Cloud, observation_cloud
 from sgdapp.policy.train import resolve_device
 
@@ -39,10 +39,10 @@ class Policy:
     ):
         self.cfg, self.model, self.normalizer, self.device = cfg, model.eval(), normalizer, device
         self.seed = seed
-        # On a CPU the U-Net's ten batch-1 calls per chunk go through ONNX Runtime (see onnx_unet.py).
-        self.denoise: Denoise | None = None
+        # On a CPU the batch-1 DDIM chain (ten U-Net calls) runs in ONNX Runtime (see onnx_sampler.py).
+        self.sampler: Sampler | None = None
         if fast_cpu and device.type == "cpu":
-            self.denoise = onnx_denoiser(model.unet, cfg.horizon, cfg.action_dim, torch.get_num_threads())
+            self.sampler = onnx_sampler(model, torch.get_num_threads())
         self.reset()
 
     @classmethod
@@ -99,7 +99,7 @@ class Policy:
         lab = torch.from_numpy(np.stack([c.labels for c in clouds]))[None].to(dev)
         h = self.normalizer.h.normalize(torch.from_numpy(np.stack([c.h for c in clouds]))[None].to(dev))
         cond = self.model.condition(pts, lab, h)
-        act = self.normalizer.action.unnormalize(self.model.sample(cond, self.gen, self.denoise))[0].cpu().numpy()
+        act = self.normalizer.action.unnormalize(self.model.sample(cond, self.gen, self.sampler))[0].cpu().numpy()
         act = act.astype(np.float64)
         act[:, :3] = act[:, :3] @ clouds[-1].rotation.T.astype(np.float64)  # reference -> base frame
         if not np.all(np.isfinite(act)):

@@ -107,31 +107,64 @@ def test_film_table_is_the_per_step_unet():
             assert want.abs().max() > 1e-2
 
 
-def test_onnx_denoiser_is_the_torch_unet_and_falls_back_off_its_shape():
-    """ONNX Runtime's U-Net gives torch's output (batch 1, every DDIM step); other shapes use torch."""
+@pytest.mark.parametrize("prediction", ["sample", "epsilon"])
+@pytest.mark.parametrize("clip", [True, False])
+def test_ddim_coefficients_are_diffusers_step(prediction, clip):
+    """The closed-form DDIM step the ONNX sampler runs is diffusers' `DDIMScheduler.step`, clip included."""
+    from diffusers import DDIMScheduler
+    from sgdapp.policy.onnx_sampler import ddim_coefficients
+
+    sched = DDIMScheduler(
+        num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=clip,
+        prediction_type=prediction, set_alpha_to_one=True,
+    )  # fmt: skip
+    sched.set_timesteps(10)
+    coefs, clip_range = ddim_coefficients(sched)
+    assert coefs.shape == (10, 5) and (clip_range is not None) == clip
+    gen = torch.Generator().manual_seed(0)
+    for t, (u, v, a, b, c) in zip(sched.timesteps, coefs.tolist(), strict=True):
+        x, y = 2 * torch.randn(1, 4, 4, generator=gen), 2 * torch.randn(1, 4, 4, generator=gen)  # past the clip
+        p0 = u * x + v * y
+        p0 = p0.clamp(-clip_range, clip_range) if clip else p0
+        torch.testing.assert_close(a * p0 + b * x + c * y, sched.step(y, t, x).prev_sample, rtol=1e-5, atol=1e-5)
+
+
+def test_onnx_sampler_is_the_torch_chain_and_falls_back_off_its_shape():
+    """ONNX Runtime's whole DDIM chain gives torch's actions at batch 1; other shapes use torch."""
     pytest.importorskip("onnxruntime")
-    from sgdapp.policy.onnx_unet import OnnxDenoiser
+    from sgdapp.policy.onnx_sampler import OnnxSampler
 
     cfg = tiny()
     cfg.model.down_dims = (32, 64, 64)  # three levels: down, mid and up blocks, a ConvTranspose
     m = SGDModel(cfg).eval()
     with torch.no_grad():
-        for p in m.parameters():
+        for p in m.parameters():  # away from the near-zero init so a wrong graph would show
             p.add_(torch.randn_like(p) * 0.1)
-        fast = OnnxDenoiser(m.unet, cfg.horizon, cfg.action_dim)
-        cond, x = torch.randn(1, 2 * (32 + 32)), torch.randn(1, 4, 4)
-        for films in m.unet.film_table(torch.tensor([99, 50, 0]), cond):
-            want = m.unet.denoise(x, films)
-            torch.testing.assert_close(fast(x, films), want, rtol=1e-5, atol=1e-5)
-            assert want.abs().max() > 1e-2
-        # a whole DDIM chain from the same noise
-        a = m.sample(cond, torch.Generator().manual_seed(3), fast)
-        b = m.sample(cond, torch.Generator().manual_seed(3))
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
-        # batch 2 is not the exported shape: the torch path answers
-        cond2, x2 = torch.randn(2, 2 * (32 + 32)), torch.randn(2, 4, 4)
-        films2 = m.unet.film_table(torch.tensor([10]), cond2)[0]
-        torch.testing.assert_close(fast(x2, films2), m.unet.denoise(x2, films2), rtol=0, atol=0)
+    fast = OnnxSampler(m)
+    for seed in range(3):
+        gen = torch.Generator().manual_seed(seed)
+        cond, noise = 2 * torch.randn(1, m.cond_dim, generator=gen), torch.randn(1, 4, 4, generator=gen)
+        want = m.ddim(noise, cond)
+        torch.testing.assert_close(fast(noise, cond), want, rtol=1e-5, atol=1e-5)
+        assert want.abs().max() > 1e-2
+    cond = torch.randn(1, m.cond_dim)
+    a = m.sample(cond, torch.Generator().manual_seed(3), fast)
+    torch.testing.assert_close(a, m.sample(cond, torch.Generator().manual_seed(3)), rtol=1e-5, atol=1e-5)
+    cond2, noise2 = torch.randn(2, m.cond_dim), torch.randn(2, 4, 4)  # not the exported shape: torch answers
+    torch.testing.assert_close(fast(noise2, cond2), m.ddim(noise2, cond2), rtol=0, atol=0)
+
+
+def test_onnx_sampler_that_disagrees_with_torch_is_not_used(monkeypatch):
+    """A graph off the torch chain (here: wrong DDIM coefficients) is refused when built; torch stays."""
+    pytest.importorskip("onnxruntime")
+    from sgdapp.policy import onnx_sampler
+
+    real = onnx_sampler.ddim_coefficients
+    monkeypatch.setattr(onnx_sampler, "ddim_coefficients", lambda s: (real(s)[0] * 1.01, real(s)[1]))
+    m = SGDModel(tiny()).eval()
+    assert onnx_sampler.onnx_sampler(m) is None
+    monkeypatch.setattr(onnx_sampler, "ddim_coefficients", real)
+    assert onnx_sampler.onnx_sampler(m) is not None
 
 
 def test_policy_keeps_torch_without_onnxruntime(trained, monkeypatch):
@@ -143,8 +176,8 @@ def test_policy_keeps_torch_without_onnxruntime(trained, monkeypatch):
     fast = Policy.from_checkpoint(out, device="cpu")
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
     plain = Policy.from_checkpoint(out, device="cpu")
-    assert plain.denoise is None
-    if fast.denoise is not None:
+    assert plain.sampler is None
+    if fast.sampler is not None:
         np.testing.assert_allclose(fast.predict(hist), plain.predict(hist), rtol=1e-4, atol=1e-5)
 
 
