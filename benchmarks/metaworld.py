@@ -65,10 +65,18 @@ not reproduced here (we do not have them verified). The paper's DP3 crops its cl
 workspace, as our `dp3-crop` does."""
 VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True, crop_of=workspace_crop),
+    "dp3-crop-px1": Variant(
+        "dp3",
+        "DP3 with a workspace crop, every pixel",
+        crop_by_task=True,
+        crop_of=workspace_crop,
+        flags=("--pixel-stride=1",),
+    ),
 }
 """paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
-BASELINES = ("sgd", "dp3", "dp3-crop")
-"""What main and region compare (camera: sgd and dp3)."""
+BASELINES = ("sgd", "dp3", "dp3-crop", "dp3-crop-px1")
+"""What main and region compare (camera: sgd and dp3). dp3-crop-px1 is dp3-crop without sgdapp's
+2-pixel stride, which under uniform sampling thins the 128x128 frame's few object pixels too."""
 
 
 def sgdapp() -> list[str]:

@@ -82,12 +82,14 @@ class Variant:
     crop_of: Callable[[str], Sequence[float]] | None = None
     """Task -> workspace box for another benchmark's scene (MetaWorld's `workspace_crop`); None:
     this module's TASK_CROPS.get(task, WORKSPACE_CROP)."""
+    flags: tuple[str, ...] = ()
+    """Further `sgdapp train` flags, the same for every task (e.g. `--pixel-stride=1`)."""
 
     def train_flags(self, task: str) -> tuple[str, ...]:
         if not self.crop_by_task:
-            return ()
+            return self.flags
         box = self.crop_of(task) if self.crop_of is not None else TASK_CROPS.get(task, WORKSPACE_CROP)
-        return (f"--crop={','.join(f'{v:g}' for v in box)}",)
+        return (f"--crop={','.join(f'{v:g}' for v in box)}", *self.flags)
 
 
 VARIANTS = {

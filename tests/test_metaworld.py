@@ -344,6 +344,10 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
         lo, hi = crop_box(flags[0].split("=", 1)[1])  # what `sgdapp train` parses
         assert preset == "dp3" and len(flags) == 1 and (*lo, *hi) == workspace_crop(task)
     assert bench.train_preset_and_flags("dp3", "push", bench.VARIANTS) == ("dp3", ())
+    # dp3-crop-px1: the same box, and every pixel (the stride would thin the few object pixels)
+    preset, flags = bench.train_preset_and_flags("dp3-crop-px1", "push", bench.VARIANTS)
+    assert preset == "dp3" and flags == (bench.train_preset_and_flags("dp3-crop", "push", bench.VARIANTS)[1][0],
+                                         "--pixel-stride=1")
     # the stand-in's own dp3-crop keeps its box
     stand_in = sys.modules["paper_tables"]  # the module benchmarks/metaworld.py reuses
     assert stand_in.train_preset_and_flags("dp3-crop", "push")[1] == ("--crop=0.22,-0.42,0.001,0.75,0.42,0.45",)

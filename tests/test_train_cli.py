@@ -208,6 +208,18 @@ def test_a_crop_that_misses_the_scene_is_a_user_error_before_training(tmp_path, 
     assert not (ckpt / "manifest.json").exists()
 
 
+def test_pixel_stride_is_checked_and_saved(dataset, tmp_path, capsys):
+    ckpt = tmp_path / "ckpt"
+    base = ["train", str(dataset), "--out", str(ckpt), "--preset", "dp3", "--steps", "2", "--batch", "8"]
+    base += ["--points", "64", "--device", "cpu", "--threads", "1"]
+    assert main([*base, "--pixel-stride", "0"]) == 2
+    assert "--pixel-stride must be positive" in capsys.readouterr().err
+    assert not ckpt.exists() or not (ckpt / "manifest.json").exists()
+    assert main([*base, "--pixel-stride", "1"]) == 0
+    assert "pixel stride 1" in capsys.readouterr().out
+    assert json.loads((ckpt / "config.json").read_text())["sgp"]["pixel_stride"] == 1
+
+
 def test_crop_is_saved_keys_the_cache_and_crops_at_inference(dataset, tmp_path, capsys):
     from sgdapp.app.training import prepare_frames, usable_entries
     from sgdapp.policy.config import SGPConfig

@@ -51,6 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval and deploy crop the same (default: +-1 m about the origin; write --crop=-0.1,... "
         "when it starts with a minus)",
     )
+    p.add_argument(
+        "--pixel-stride",
+        type=int,
+        help="use every k-th background pixel in both directions before sampling (default: the preset's, 2; "
+        "object pixels are all kept with category sampling, but uniform sampling thins them too: use 1 for "
+        "small frames such as MetaWorld's 128x128); stored in the checkpoint",
+    )
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; 1 is faster on a busy machine)")
@@ -96,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.train import Progress, TrainConfig, Trainer
 
-    for name in ("batch", "steps", "epochs", "points", "checkpoint_every", "threads"):
+    for name in ("batch", "steps", "epochs", "points", "pixel_stride", "checkpoint_every", "threads"):
         value = getattr(args, name)
         if value is not None and value < (0 if name == "checkpoint_every" else 1):
             raise CliError(f"--{name.replace('_', '-')} must be positive")
@@ -106,13 +113,15 @@ def run(args: argparse.Namespace) -> int:
             cfg.sgp.n_points = args.points
         if args.crop:
             cfg.sgp.crop_min, cfg.sgp.crop_max = args.crop
+        if args.pixel_stride:
+            cfg.sgp.pixel_stride = args.pixel_stride
         cfg.validate()
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
     entries = usable_entries(args.dataset, args.include_incomplete, args.include_failed)
     print(
         f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
-        f"size {args.size}, crop {crop_text(cfg)}"
+        f"size {args.size}, crop {crop_text(cfg)}, pixel stride {cfg.sgp.pixel_stride}"
     )
     frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
     samples = make_samples(frames, cfg)
