@@ -427,22 +427,45 @@ def plots(table: dict) -> list[Path]:
         print("matplotlib not installed: no PNG plots (pip install matplotlib)")
         return []
     written = []
+    palette = {"sgd": "tab:blue", "dp3": "tab:orange", "dp3-crop": "tab:red"}
     for exp, rows in table.items():
-        fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 3.5))
-        labels = [f"{r['task']}\n{r['preset']}\n{r['setting']}" for r in rows]
-        palette = {"sgd": "tab:blue", "dp3": "tab:orange", "dp3-crop": "tab:red"}
-        colours = [palette.get(r["preset"], "tab:green") for r in rows]
-        ax.bar(range(len(rows)), [100 * r["mean_success"] for r in rows], color=colours)
-        ax.set_xticks(range(len(rows)), labels, fontsize=6)
-        ax.set_ylabel("success %")
-        ax.set_ylim(0, 100)
-        ax.set_title(exp)
-        fig.tight_layout()
+        if exp.startswith("region,"):
+            fig = _region_figure(plt, exp, rows, palette)
+        else:
+            fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(rows)), 3.5))
+            labels = [f"{r['task']}\n{r['preset']}\n{r['setting']}" for r in rows]
+            colours = [palette.get(r["preset"], "tab:green") for r in rows]
+            ax.bar(range(len(rows)), [100 * r["mean_success"] for r in rows], color=colours)
+            ax.set_xticks(range(len(rows)), labels, fontsize=6)
+            ax.set_ylabel("success %")
+            ax.set_ylim(0, 100)
+            ax.set_title(exp)
+            fig.tight_layout()
         path = RESULTS / f"paper_{exp.replace(', ', '_')}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
     return written
+
+
+def _region_figure(plt, exp: str, rows: list[dict], palette: dict[str, str]):
+    """Success against the start-region scale k, one panel per task, one line per preset."""
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.5), squeeze=False, sharey=True)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for preset in sorted({r["preset"] for r in rows if r["task"] == task}):
+            pts = sorted((float(r["setting"].split("=")[1]), 100 * r["mean_success"])
+                         for r in rows if r["task"] == task and r["preset"] == preset)
+            ax.plot(*zip(*pts, strict=True), marker="o", label=preset, color=palette.get(preset, "tab:green"))
+        ax.set_title(task)
+        ax.set_xlabel("start region scale k (area)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success %")
+    axes[0][-1].legend(fontsize=8)
+    fig.suptitle(exp, fontsize=9)
+    fig.tight_layout()
+    return fig
 
 
 def report() -> None:

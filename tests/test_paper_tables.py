@@ -211,3 +211,29 @@ def test_ablations_run_inside_and_outside_the_demonstrated_region(pt):
     assert {c.key for c in cells if c.region_scale == 1} == {
         f"ablations/pick-place_{p}_s0_k=1" for p in ("no-cat", "base-frame", "no-aug")
     }
+
+
+def test_region_plot_draws_success_against_k_per_task(pt, tmp_path, monkeypatch):
+    """The region experiment is plotted as lines over k (one panel per task), the others as bars."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    monkeypatch.setattr(pt, "RESULTS", tmp_path)
+    rows = []
+    for task in ("pick-place", "push"):
+        for preset, rates in (("sgd", (0.9, 0.8, 0.6)), ("dp3-crop", (0.7, 0.2, 0.1))):
+            for k, rate in zip((1, 4, 6), rates, strict=True):
+                c = cell(pt, preset, rate)
+                c["cell"].update(experiment="region", task=task, setting=f"k={k}")
+                rows.append(c)
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda fig, path, **kw: figures.append((fig, Path(path))))
+    table = pt.aggregate([*rows, cell(pt, "sgd", 1.0)])
+    pt.plots(table)
+    by_name = {path.name: fig for fig, path in figures}
+    region = by_name["paper_region_3000x64_lr_5e-4_points_256.png"]
+    panels = [ax for ax in region.axes if ax.get_title()]
+    assert [ax.get_title() for ax in panels] == ["pick-place", "push"]
+    sgd_line = next(line for line in panels[1].get_lines() if line.get_label() == "sgd")
+    assert list(sgd_line.get_xdata()) == [1.0, 4.0, 6.0] and list(sgd_line.get_ydata()) == [90.0, 80.0, 60.0]
+    assert len(by_name["paper_main_3000x64_lr_5e-4_points_256.png"].axes[0].patches) == 1  # bars
