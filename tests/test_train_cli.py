@@ -139,16 +139,43 @@ def test_clean_actions_drops_trailing_and_fills_gaps():
         clean_actions({"action": np.full((3, 4), np.nan)}, "ep")
 
 
-def test_busy_machine_trains_with_one_thread(monkeypatch, capsys):
+def test_busy_machine_trains_with_the_cores_left(monkeypatch, capsys):
     from sgdapp.app.commands import train
 
     monkeypatch.setattr(train.os, "cpu_count", lambda: 2)
-    monkeypatch.setattr(train.os, "getloadavg", lambda: (3.0, 3.0, 3.0))
+    monkeypatch.setattr(train, "busy_cores", lambda: 1.0)  # one other job on a 2-core machine
     assert train.choose_threads(None) == 1
     assert "machine busy" in capsys.readouterr().out
     assert train.choose_threads(2) == 2
-    monkeypatch.setattr(train.os, "getloadavg", lambda: (0.2, 0.2, 0.2))
+    monkeypatch.setattr(train, "busy_cores", lambda: 3.0)
+    assert train.choose_threads(None) == 1
+    monkeypatch.setattr(train, "busy_cores", lambda: 0.2)
     assert train.choose_threads(None) is None
+    monkeypatch.setattr(train.os, "cpu_count", lambda: 16)
+    monkeypatch.setattr(train, "busy_cores", lambda: 4.2)
+    assert train.choose_threads(None) == 12
+
+
+def test_busy_cores_reads_what_the_cpus_do_now(monkeypatch, tmp_path):
+    """From two /proc/stat samples, not the lagging load average."""
+    from sgdapp.app import cpu_load
+
+    samples = iter([
+        "cpu  100 0 100 800 0 0 0 0 0 0\ncpu0 ...\n",
+        "cpu  250 0 150 1000 0 0 0 0 0 0\ncpu0 ...\n",  # +200 busy of +400: half the CPUs
+    ])
+    stat = tmp_path / "stat"
+
+    class FakeStat:
+        def read_text(self):
+            return next(samples)
+
+    monkeypatch.setattr(cpu_load, "PROC_STAT", FakeStat())
+    monkeypatch.setattr(cpu_load.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(cpu_load.os, "getloadavg", lambda: (9.0, 9.0, 9.0))
+    assert cpu_load.busy_cores(interval=0.0) == pytest.approx(1.0)
+    monkeypatch.setattr(cpu_load, "PROC_STAT", stat)  # missing file: the load average
+    assert cpu_load.busy_cores(interval=0.0) == 9.0
 
 
 WORKSPACE = "0.22,-0.42,0.001,0.75,0.42,0.45"  # the dp3-crop benchmark's box (base frame)

@@ -7,6 +7,7 @@ import os
 import sys
 import time
 
+from sgdapp.app.cpu_load import busy_cores
 from sgdapp.app.errors import CliError
 
 DEFAULT_STEPS = 3000
@@ -82,16 +83,21 @@ def _fmt_time(s: float) -> str:
 
 
 def choose_threads(requested: int | None) -> int | None:
-    """All cores, unless the machine is already busy: then torch's threads wait on each other
-    and one thread was measured 10-17x faster than two on a loaded 2-core machine."""
+    """All cores when the machine is idle; otherwise the cores left free, at least one (torch's
+    threads wait on each other when one of them shares a core with another job)."""
     if requested is not None:
         return requested
     cores = os.cpu_count() or 1
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    if cores > 1 and load >= cores - 0.5:
-        print(f"machine busy (load {load:.1f} on {cores} cores): training with 1 thread (--threads to override)")
-        return 1
-    return None
+    if cores == 1:
+        return None
+    busy = busy_cores()
+    free = cores - busy
+    if free >= cores - 0.5:
+        return None
+    threads = max(1, int(free + 0.5))
+    print(f"machine busy ({busy:.1f} of {cores} cores in use): training with {threads} thread(s) "
+          "(--threads to override)")
+    return threads
 
 
 def run(args: argparse.Namespace) -> int:
