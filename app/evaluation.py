@@ -6,11 +6,13 @@ import math
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 from sgdapp.app.rollout import ChunkPolicy, Labeler, OracleLabeler, RolloutConfig, StepRecord, run_episode
 from sgdapp.app.seeds import eval_seeds
+from sgdapp.drivers.interfaces import Camera, CameraFrame, CameraInfo
 
 Z95 = 1.959963984540054
 
@@ -38,6 +40,10 @@ class EvalSettings:
     masks: str = "oracle"  # oracle | click
     width: int = 320
     height: int = 240
+    calibrated: bool = True
+    """False: the camera is moved by `camera_offset` but the policy is given its nominal pose, as
+    after a bump nobody re-calibrated (the paper's DP3 failure case; with True both back-project
+    with the moved camera's true extrinsics)."""
 
 
 @dataclass
@@ -60,6 +66,7 @@ class EvalReport:
     ci95_high: float
     region_scale: float
     camera_offset: list[float]
+    calibrated: bool
     masks: str
     seeds: list[int]
     per_episode: list[dict]
@@ -73,6 +80,25 @@ class EvalReport:
 
 
 EpisodeHook = Callable[[int, StepRecord], None]  # (seed, record)
+
+
+class StaleCalibration:
+    """A camera that has moved since it was calibrated: frames from where it is now, and the
+    pose it had when calibrated as its extrinsics."""
+
+    def __init__(self, camera: Camera, calibrated_pose: np.ndarray) -> None:
+        self.camera = camera
+        self.calibrated_pose = np.array(calibrated_pose, dtype=np.float64)
+
+    @property
+    def info(self) -> CameraInfo:
+        return replace(self.camera.info, T_base_camera=self.calibrated_pose.copy())
+
+    def read(self) -> CameraFrame:
+        return self.camera.read()
+
+    def close(self) -> None:
+        self.camera.close()
 
 
 def make_labeler(kind: str, env) -> Labeler:
@@ -95,6 +121,9 @@ def evaluate(policy: ChunkPolicy, settings: EvalSettings, checkpoint: str | None
     env = SimEnv(settings.task, SimConfig(width=settings.width, height=settings.height,
                                           region_scale=settings.region_scale,
                                           camera_offset=settings.camera_offset))
+    camera = env.camera
+    if not settings.calibrated:
+        camera = StaleCalibration(env.camera, replace(env.config.camera(), offset=(0.0,) * 6).T_base_camera)
     seeds = eval_seeds(settings.seed, settings.episodes)
     reports: list[EpisodeReport] = []
     t0 = time.perf_counter()
@@ -105,7 +134,7 @@ def evaluate(policy: ChunkPolicy, settings: EvalSettings, checkpoint: str | None
             if episode_started is not None:
                 episode_started(seed, env)
             hook = None if on_step is None else (lambda rec, s=seed: on_step(s, rec))
-            res = run_episode(env.robot, env.camera, policy, labeler,
+            res = run_episode(env.robot, camera, policy, labeler,
                               RolloutConfig(max_steps=env.time_limit_steps), success=env.success, on_step=hook)
             ms = sorted(res.policy_ms)
             rep = EpisodeReport(seed=seed, success=res.success, steps=res.steps,
@@ -123,7 +152,8 @@ def evaluate(policy: ChunkPolicy, settings: EvalSettings, checkpoint: str | None
     done = [r.steps_to_success for r in reports if r.steps_to_success is not None]
     return EvalReport(task=settings.task, episodes=len(reports), successes=k, success_rate=k / len(reports),
                       ci95_low=lo, ci95_high=hi, region_scale=settings.region_scale,
-                      camera_offset=list(settings.camera_offset), masks=settings.masks, seeds=seeds,
+                      camera_offset=list(settings.camera_offset), calibrated=settings.calibrated,
+                      masks=settings.masks, seeds=seeds,
                       per_episode=[asdict(r) for r in reports],
                       mean_steps_to_success=sum(done) / len(done) if done else None,
                       wall_s=time.perf_counter() - t0, checkpoint=checkpoint)

@@ -1,6 +1,6 @@
 """The paper's four experiments on the UR5e stand-in (and one of our own: click masks), as resumable cells.
 
-    .venv/bin/python benchmarks/paper_tables.py [--experiments main,ablations,region,camera,masks]
+    .venv/bin/python benchmarks/paper_tables.py [--experiments main,ablations,region,camera,uncalibrated,masks]
         [--tasks pick-place,push,sweep-into,shelf-place] [--seeds 0,1,2] [--episodes 50]
         [--steps 3000] [--batch 64] [--workers 2] [--ray ADDRESS] [--report-only]
 
@@ -9,7 +9,10 @@
 2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1 and k = 4).
 3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
    `sgd` against `dp3` and `dp3-crop` (demos always come from k = 1, the "demonstrated region").
-4. camera: six offsets of the camera, `sgd` against `dp3` and `dp3-crop`.
+4. camera: six offsets of the camera, `sgd` against `dp3` and `dp3-crop`. Both back-project with
+   the moved camera's true extrinsics; `uncalibrated` runs the same offsets with the policy
+   given the nominal camera pose, as after a bump nobody re-calibrated (`sgdapp eval
+   --uncalibrated`).
 5. masks: `sgd` with labels from the click segmenter and tracker (`sgdapp eval --masks click`,
    the first frame clicked once per object, then tracked) instead of the renderer's (k = 1).
 
@@ -136,6 +139,7 @@ class Cell:
     region_scale: float = 1.0
     camera_offset: tuple[float, ...] = (0.0,) * 6
     masks: str = "oracle"  # labels from the renderer, or "click": the click segmenter + tracker
+    calibrated: bool = True  # False: the policy is given the camera's nominal pose after the offset
 
     @property
     def key(self) -> str:
@@ -177,6 +181,12 @@ def plan(
                 elif exp == "camera":
                     cells += [
                         Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
+                        for p in BASELINES
+                        for name, off in CAMERA_OFFSETS.items()
+                    ]
+                elif exp == "uncalibrated":
+                    cells += [
+                        Cell(exp, task, p, seed, f"uncalibrated:{name}", camera_offset=off, calibrated=False)
                         for p in BASELINES
                         for name, off in CAMERA_OFFSETS.items()
                     ]
@@ -282,6 +292,8 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     name = f"{cell.task}_k{cell.region_scale:g}_cam{offset}_n{episodes}_s{cell.seed}"
     if cell.masks != "oracle":
         name += f"_masks-{cell.masks}"
+    if not cell.calibrated:
+        name += "_uncalibrated"
     out = WORK / "eval" / ckpt.name / f"{name}.json"
     with _locked(WORK / "locks" / f"eval_{ckpt.name}_{name}.lock"):
         if not out.exists():
@@ -302,6 +314,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
                     str(cell.seed),
                     "--masks",
                     cell.masks,
+                    *(() if cell.calibrated else ("--uncalibrated",)),
                     "--out",
                     str(out),
                     "--json",
@@ -515,7 +528,7 @@ def run_ray(cells: list[Cell], budget: Budget, episodes: int, address: str) -> N
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--experiments", default="main,ablations,region,camera,masks")
+    ap.add_argument("--experiments", default="main,ablations,region,camera,uncalibrated,masks")
     ap.add_argument("--tasks", default=",".join(ALL_TASKS))
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--episodes", type=int, default=50)

@@ -42,7 +42,7 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   fi
 fi
 
-# 4. sgdapp, editable, with the test and lint tools.
+# 4. sgdapp, editable, with the test and lint tools and matplotlib (the benchmarks' plots, which the tests draw).
 echo "[setup] installing sgdapp and its dependencies"
-"${PIP[@]}" install -e ".[dev]"
+"${PIP[@]}" install -e ".[dev,bench]"
 echo "$stamp_src" > .setup-stamp

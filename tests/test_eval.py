@@ -173,3 +173,46 @@ def test_click_masks_in_the_loop_follow_the_oracle():
     ious.append(iou(lab, obs.labels, 1))
     assert min(ious) > 0.6, ious
     env.close()
+
+
+class PoseRecorder(ZeroPolicy):
+    """Keeps the extrinsics and the depth the policy was given."""
+
+    def __init__(self):
+        self.poses, self.depths = [], []
+
+    def act(self, history):
+        self.poses.append(history[-1].T_base_camera.copy())
+        self.depths.append(history[-1].depth.copy())
+        return [Action(np.zeros(3), 0.0) for _ in range(100)]
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_uncalibrated_camera_moves_the_frames_but_not_the_extrinsics(calibrated):
+    offset = (0.0, 0.0, 0.0, 0.0, 0.0, 15.0)
+    policy = PoseRecorder()
+    report = evaluate(policy, EvalSettings(task="push", episodes=1, width=96, height=72, camera_offset=offset,
+                                           calibrated=calibrated))
+    assert report.calibrated is calibrated
+    env = SimEnv("push", SimConfig(width=96, height=72, camera_offset=offset))
+    nominal = SimEnv("push", SimConfig(width=96, height=72))
+    try:
+        moved_pose, nominal_pose = env.camera.info.T_base_camera, nominal.camera.info.T_base_camera
+        assert not np.allclose(moved_pose, nominal_pose, atol=1e-3)
+        expected = moved_pose if calibrated else nominal_pose
+        assert all(np.allclose(p, expected) for p in policy.poses)
+        env.reset(report.seeds[0])
+        nominal.reset(report.seeds[0])
+        first = policy.depths[0]  # always what the moved camera sees
+        assert np.allclose(first, env.camera.read().depth, atol=1e-4)
+        assert not np.allclose(first, nominal.camera.read().depth, atol=1e-2)
+    finally:
+        env.close()
+        nominal.close()
+
+
+def test_uncalibrated_without_a_camera_offset_is_refused(tmp_path, capsys):
+    from sgdapp.app.cli import main
+
+    assert main(["eval", "--ckpt", str(tmp_path), "--task", "push", "--uncalibrated"]) == 2
+    assert "--uncalibrated needs a --camera-offset" in capsys.readouterr().err

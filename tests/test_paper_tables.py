@@ -237,3 +237,37 @@ def test_region_plot_draws_success_against_k_per_task(pt, tmp_path, monkeypatch)
     sgd_line = next(line for line in panels[1].get_lines() if line.get_label() == "sgd")
     assert list(sgd_line.get_xdata()) == [1.0, 4.0, 6.0] and list(sgd_line.get_ydata()) == [90.0, 80.0, 60.0]
     assert len(by_name["paper_main_3000x64_lr_5e-4_points_256.png"].axes[0].patches) == 1  # bars
+
+
+def test_uncalibrated_cells_reuse_the_checkpoint_but_run_their_own_evaluation(pt, tmp_path, monkeypatch):
+    """Same offsets as the camera experiment, `--uncalibrated` passed, never the calibrated run's result."""
+    cells = pt.plan(["camera", "uncalibrated"], ["pick-place"], [0])
+    uncal = [c for c in cells if c.experiment == "uncalibrated"]
+    cal = [c for c in cells if c.experiment == "camera"]
+    assert len(uncal) == len(cal) == len(pt.CAMERA_OFFSETS) * len(pt.BASELINES)
+    assert all(not c.calibrated for c in uncal) and all(c.calibrated for c in cal)
+    assert {(c.preset, c.camera_offset) for c in uncal} == {(c.preset, c.camera_offset) for c in cal}
+    monkeypatch.setattr(pt, "WORK", tmp_path)
+    monkeypatch.setattr(pt, "CELLS", tmp_path / "cells")
+    monkeypatch.setattr(pt, "ensure_demos", lambda task, budget: tmp_path / "data" / task)
+    evals = []
+
+    def fake_run(cmd, log):
+        if "train" in cmd:
+            Path(cmd[cmd.index("--out") + 1]).mkdir(parents=True, exist_ok=True)
+            return
+        evals.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rate = 0.0 if "--uncalibrated" in cmd else 1.0
+        keys = ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
+        out.write_text(json.dumps(dict(zip(keys, ("pick-place", 2, int(2 * rate), rate, 0.0, 1.0, [1, 2], 1.0),
+                                               strict=True))))
+
+    monkeypatch.setattr(pt, "_run", fake_run)
+    budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
+    pick = [c for c in cal + uncal if c.preset == "sgd" and c.setting.endswith("rz+15deg")]
+    results = [pt.run_cell(c, budget, 2)["success_rate"] for c in pick]
+    assert results == [1.0, 0.0]
+    assert ["--uncalibrated" in c for c in evals] == [False, True]
+    assert evals[0][evals[0].index("--ckpt") + 1] == evals[1][evals[1].index("--ckpt") + 1]

@@ -20,6 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--region-scale", type=region_scale, default=1.0, help="object start region area scale k")
     p.add_argument("--camera-offset", type=camera_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
                    help="metres and degrees; rotations turn about the camera's look-at point")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="with --camera-offset: give the policy the camera's nominal pose, as after a bump nobody "
+                        "re-calibrated (default: the moved camera's true extrinsics)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (selects a disjoint set of scenes)")
     p.add_argument("--masks", choices=["oracle", "click"], default="oracle",
                    help="labels from the renderer (oracle) or the click segmenter + tracker")
@@ -46,6 +49,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError(f"unknown task {args.task!r}; known tasks: {', '.join(TASKS)}")
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
+    if args.uncalibrated and not any(args.camera_offset):
+        raise CliError("--uncalibrated needs a --camera-offset: without one the calibration is right")
     if not args.ckpt.is_dir():
         raise CliError(f"checkpoint folder {args.ckpt} does not exist")
     try:
@@ -53,7 +58,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     except PolicyError as exc:
         raise CliError(f"cannot load checkpoint {args.ckpt}: {exc}") from None
     settings = EvalSettings(task=args.task, episodes=args.episodes, seed=args.seed, region_scale=args.region_scale,
-                            camera_offset=args.camera_offset, masks=args.masks)
+                            camera_offset=args.camera_offset, masks=args.masks,
+                            calibrated=not args.uncalibrated)
     hooks = {}
     if args.record is not None:
         from sgdapp.app.eval_logging import EpisodeLogger
@@ -75,7 +81,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         print(f"{report.task}: {report.successes}/{report.episodes} = {100 * report.success_rate:.1f}% "
               f"(95% CI {100 * report.ci95_low:.1f}-{100 * report.ci95_high:.1f}), k={report.region_scale}, "
-              f"camera offset {report.camera_offset}, {report.wall_s:.0f} s")
+              f"camera offset {report.camera_offset}{'' if report.calibrated else ' (uncalibrated)'}, "
+              f"{report.wall_s:.0f} s")
         if args.record is not None:
             print(f"episodes logged in {args.record}")
     return 0
