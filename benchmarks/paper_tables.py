@@ -462,22 +462,27 @@ def plots(table: dict) -> list[Path]:
 
 
 def _region_figure(plt, exp: str, rows: list[dict], palette: dict[str, str]):
-    """Success against the start-region scale k, one panel per task, one line per preset."""
+    """Success against the start-region scale k, one panel per task, one line per preset; one
+    legend for the figure, so a preset missing from the last panel is still named."""
     tasks = sorted({r["task"] for r in rows})
+    scales = sorted({float(r["setting"].split("=")[1]) for r in rows})
     fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.5), squeeze=False, sharey=True)
+    lines = {}
     for ax, task in zip(axes[0], tasks, strict=True):
         for preset in sorted({r["preset"] for r in rows if r["task"] == task}):
             pts = sorted((float(r["setting"].split("=")[1]), 100 * r["mean_success"])
                          for r in rows if r["task"] == task and r["preset"] == preset)
-            ax.plot(*zip(*pts, strict=True), marker="o", label=preset, color=palette.get(preset, "tab:green"))
+            (lines[preset],) = ax.plot(*zip(*pts, strict=True), marker="o", label=preset,
+                                       color=palette.get(preset, "tab:green"))
         ax.set_title(task)
         ax.set_xlabel("start region scale k (area)")
+        ax.set_xticks(scales)
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success %")
-    axes[0][-1].legend(fontsize=8)
+    fig.legend(list(lines.values()), list(lines), loc="upper right", fontsize=8)
     fig.suptitle(exp, fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.92, 1))
     return fig
 
 

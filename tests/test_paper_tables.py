@@ -226,6 +226,10 @@ def test_region_plot_draws_success_against_k_per_task(pt, tmp_path, monkeypatch)
                 c = cell(pt, preset, rate)
                 c["cell"].update(experiment="region", task=task, setting=f"k={k}")
                 rows.append(c)
+    for k in (1, 4):  # a preset in the first panel only
+        c = cell(pt, "dp3", 0.1)
+        c["cell"].update(experiment="region", task="pick-place", setting=f"k={k}")
+        rows.append(c)
     figures = []
     monkeypatch.setattr(plt.Figure, "savefig", lambda fig, path, **kw: figures.append((fig, Path(path))))
     table = pt.aggregate([*rows, cell(pt, "sgd", 1.0)])
@@ -236,6 +240,7 @@ def test_region_plot_draws_success_against_k_per_task(pt, tmp_path, monkeypatch)
     assert [ax.get_title() for ax in panels] == ["pick-place", "push"]
     sgd_line = next(line for line in panels[1].get_lines() if line.get_label() == "sgd")
     assert list(sgd_line.get_xdata()) == [1.0, 4.0, 6.0] and list(sgd_line.get_ydata()) == [90.0, 80.0, 60.0]
+    assert sorted(t.get_text() for t in region.legends[0].get_texts()) == ["dp3", "dp3-crop", "sgd"]
     assert len(by_name["paper_main_3000x64_lr_5e-4_points_256.png"].axes[0].patches) == 1  # bars
 
 
