@@ -77,26 +77,7 @@ def test_dp3_crop_trains_preset_dp3_with_the_workspace_crop(pt, tmp_path, monkey
     monkeypatch.setattr(pt, "CELLS", tmp_path / "cells")
     monkeypatch.setattr(pt, "ensure_demos", lambda task, budget: tmp_path / "data" / task)
 
-    def fake_run(cmd, log):
-        runs.append(cmd)
-        if "train" in cmd:
-            Path(cmd[cmd.index("--out") + 1]).mkdir(parents=True, exist_ok=True)
-        else:
-            report = {
-                "task": "push",
-                "episodes": 2,
-                "successes": 1,
-                "success_rate": 0.5,
-                "ci95_low": 0.1,
-                "ci95_high": 0.9,
-                "seeds": [1, 2],
-                "wall_s": 3.0,
-            }
-            out = Path(cmd[cmd.index("--out") + 1])
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(report))
-
-    monkeypatch.setattr(pt, "_run", fake_run)
+    monkeypatch.setattr(pt, "_run", fake_sgdapp(runs))
     budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
     result = pt.run_cell(pt.Cell("region", "push", "dp3-crop", 0, "k=4", region_scale=4.0), budget, 2)
     train, evaluation = runs
@@ -170,6 +151,25 @@ def test_every_object_lies_in_the_tasks_crop_and_the_table_does_not(pt, task):
             env.close()
 
 
+def fake_sgdapp(calls: list, rate_of=lambda cmd: 0.5):
+    """Stands in for `_run`, keeping every command in `calls`: `train` makes the checkpoint
+    folder; `eval` writes a report whose success rate is `rate_of(cmd)`."""
+
+    def run(cmd, log):
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        if "train" in cmd:
+            out.mkdir(parents=True, exist_ok=True)
+            return
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rate = rate_of(cmd)
+        keys = ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
+        values = ("pick-place", 2, int(2 * rate), rate, 0.0, 1.0, [1, 2], 1.0)
+        out.write_text(json.dumps(dict(zip(keys, values, strict=True))))
+
+    return run
+
+
 def test_masks_cell_evaluates_the_sgd_checkpoint_with_click_masks_in_its_own_run(pt, tmp_path, monkeypatch):
     """The masks experiment reuses main's sgd checkpoint but never its oracle-mask evaluation."""
     (masks_cell,) = pt.plan(["masks"], ["pick-place"], [0])
@@ -178,24 +178,12 @@ def test_masks_cell_evaluates_the_sgd_checkpoint_with_click_masks_in_its_own_run
     monkeypatch.setattr(pt, "WORK", tmp_path)
     monkeypatch.setattr(pt, "CELLS", tmp_path / "cells")
     monkeypatch.setattr(pt, "ensure_demos", lambda task, budget: tmp_path / "data" / task)
-    evals = []
-
-    def fake_run(cmd, log):
-        if "train" in cmd:
-            Path(cmd[cmd.index("--out") + 1]).mkdir(parents=True, exist_ok=True)
-            return
-        evals.append(cmd)
-        out = Path(cmd[cmd.index("--out") + 1])
-        out.parent.mkdir(parents=True, exist_ok=True)
-        rate = 1.0 if cmd[cmd.index("--masks") + 1] == "click" else 0.0
-        keys = ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
-        values = ("pick-place", 2, int(2 * rate), rate, 0.0, 1.0, [1, 2], 1.0)
-        out.write_text(json.dumps(dict(zip(keys, values, strict=True))))
-
-    monkeypatch.setattr(pt, "_run", fake_run)
+    calls = []
+    monkeypatch.setattr(pt, "_run", fake_sgdapp(calls, lambda cmd: float(cmd[cmd.index("--masks") + 1] == "click")))
     budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
     oracle = pt.run_cell(pt.Cell("main", "pick-place", "sgd", 0, "k=1"), budget, 2)
     click = pt.run_cell(masks_cell, budget, 2)
+    evals = [c for c in calls if "eval" in c]
     assert [c[c.index("--masks") + 1] for c in evals] == ["oracle", "click"]
     assert evals[0][evals[0].index("--ckpt") + 1] == evals[1][evals[1].index("--ckpt") + 1]  # one checkpoint
     assert (oracle["success_rate"], click["success_rate"]) == (0.0, 1.0)  # two evaluations, not one shared
@@ -255,24 +243,12 @@ def test_uncalibrated_cells_reuse_the_checkpoint_but_run_their_own_evaluation(pt
     monkeypatch.setattr(pt, "WORK", tmp_path)
     monkeypatch.setattr(pt, "CELLS", tmp_path / "cells")
     monkeypatch.setattr(pt, "ensure_demos", lambda task, budget: tmp_path / "data" / task)
-    evals = []
-
-    def fake_run(cmd, log):
-        if "train" in cmd:
-            Path(cmd[cmd.index("--out") + 1]).mkdir(parents=True, exist_ok=True)
-            return
-        evals.append(cmd)
-        out = Path(cmd[cmd.index("--out") + 1])
-        out.parent.mkdir(parents=True, exist_ok=True)
-        rate = 0.0 if "--uncalibrated" in cmd else 1.0
-        keys = ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
-        out.write_text(json.dumps(dict(zip(keys, ("pick-place", 2, int(2 * rate), rate, 0.0, 1.0, [1, 2], 1.0),
-                                               strict=True))))
-
-    monkeypatch.setattr(pt, "_run", fake_run)
+    calls = []
+    monkeypatch.setattr(pt, "_run", fake_sgdapp(calls, lambda cmd: float("--uncalibrated" not in cmd)))
     budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
     pick = [c for c in cal + uncal if c.preset == "sgd" and c.setting.endswith("rz+15deg")]
     results = [pt.run_cell(c, budget, 2)["success_rate"] for c in pick]
+    evals = [c for c in calls if "eval" in c]
     assert results == [1.0, 0.0]
     assert ["--uncalibrated" in c for c in evals] == [False, True]
     assert evals[0][evals[0].index("--ckpt") + 1] == evals[1][evals[1].index("--ckpt") + 1]
