@@ -42,8 +42,8 @@ class EvalSettings:
     height: int = 240
     calibrated: bool = True
     """False: the camera is moved by `camera_offset` but the policy is given its nominal pose, as
-    after a bump nobody re-calibrated (the paper's DP3 failure case; with True both back-project
-    with the moved camera's true extrinsics)."""
+    after a bump nobody re-calibrated, so every back-projected point is displaced; with True the
+    policy back-projects with the moved camera's true extrinsics."""
 
 
 @dataclass
@@ -123,7 +123,7 @@ def evaluate(policy: ChunkPolicy, settings: EvalSettings, checkpoint: str | None
                                           camera_offset=settings.camera_offset))
     camera = env.camera
     if not settings.calibrated:
-        camera = StaleCalibration(env.camera, replace(env.config.camera(), offset=(0.0,) * 6).T_base_camera)
+        camera = StaleCalibration(env.camera, env.config.camera().nominal_pose)
     seeds = eval_seeds(settings.seed, settings.episodes)
     reports: list[EpisodeReport] = []
     t0 = time.perf_counter()
