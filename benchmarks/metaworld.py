@@ -14,7 +14,7 @@ logs stay under `benchmarks/results/work/metaworld/` (not committed). Cells run 
 CPU training is the bottleneck and two trainings on two cores only slow each other down.
 `--report-only` rebuilds `benchmarks/results/metaworld.{md,json}`.
 
-main and region compare `sgd`, `dp3` and `dp3-crop` (camera: `sgd` and `dp3`). `dp3-crop` is
+main, region and camera compare `sgd`, `dp3`, `dp3-crop` and `dp3-crop-px1` (`--presets` picks). `dp3-crop` is
 paper_tables' `Variant` mechanism with MetaWorld's boxes: preset `dp3` trained with `--crop` set
 to the task's `sgdapp.sim.metaworld.workspace_crop` (MetaWorld world frame; the evidence is beside
 `WORKSPACE_CROP` there, measured by `scripts/metaworld_workspace.py`), as DP3 crops its cloud to
@@ -75,7 +75,7 @@ VARIANTS = {
 }
 """paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
 BASELINES = ("sgd", "dp3", "dp3-crop", "dp3-crop-px1")
-"""What main and region compare (camera: sgd and dp3). dp3-crop-px1 is dp3-crop without sgdapp's
+"""What main, region and camera compare (`--presets` picks among them). dp3-crop-px1 is dp3-crop without sgdapp's
 2-pixel stride, which under uniform sampling thins the 128x128 frame's few object pixels too."""
 
 
@@ -96,7 +96,7 @@ def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scal
                               for k in region_scales if k != 1.0 for p in BASELINES]
                 elif exp == "camera" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
-                              for name, off in CAMERA_OFFSETS.items() for p in ("sgd", "dp3")]
+                              for name, off in CAMERA_OFFSETS.items() for p in BASELINES]
     return cells
 
 
