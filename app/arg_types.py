@@ -49,3 +49,14 @@ def crop_box(text: str) -> tuple[tuple[float, float, float], tuple[float, float,
             "give x0,y0,z0 then x1,y1,z1"
         )
     return lo, hi
+
+
+def label_list(text: str) -> tuple[int, ...]:
+    """'2' or '2,3': object labels (positive integers), sorted, without repeats."""
+    try:
+        labels = {int(p) for p in text.replace(" ", "").split(",") if p != ""}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"labels must be integers such as 2 or 2,3, got {text!r}") from None
+    if not labels or min(labels) < 1:
+        raise argparse.ArgumentTypeError(f"labels must be object labels (1 and up), got {text!r}")
+    return tuple(sorted(labels))

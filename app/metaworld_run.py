@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -120,8 +121,11 @@ class MWEvalReport:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def rollout(env: MetaWorldEnv, policy, seed: int) -> MWEpisode:
-    """One closed-loop episode; any policy fault ends it as a failure with the reason kept."""
+def rollout(env: MetaWorldEnv, policy, seed: int, on_step: Callable[[MetaWorldEnv], None] | None = None) -> MWEpisode:
+    """One closed-loop episode; any policy fault ends it as a failure with the reason kept.
+
+    `on_step(env)` is called after every step (MetaWorld's info is `env.last_info`): how
+    `scripts/metaworld_failures.py` sees where a failed episode went wrong."""
     from sgdapp.policy.errors import PolicyError
 
     obs = env.reset(seed)
@@ -139,6 +143,8 @@ def rollout(env: MetaWorldEnv, policy, seed: int) -> MWEpisode:
                 times.append(1e3 * (time.perf_counter() - t0))
             row = pending.popleft()
             obs, _ = env.step(Action(row[:3].copy(), float(row[3])))
+            if on_step is not None:
+                on_step(env)
             if env.success:
                 break
     except PolicyError as exc:

@@ -48,7 +48,7 @@ from paper_tables import (
     train_preset_and_flags,
     write_json_atomic,
 )
-from sgdapp.sim.metaworld import workspace_crop  # the adapter module; it imports MetaWorld only when used
+from sgdapp.sim.metaworld import TASKS, workspace_crop  # the adapter module; it imports MetaWorld only when used
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -72,11 +72,25 @@ VARIANTS = {
         crop_of=workspace_crop,
         flags=("--pixel-stride=1",),
     ),
+    "sgd-fixed-bg": Variant(
+        "sgd",
+        "SGD, fixed bodies as background",
+        flags_of=lambda task: (f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}",),
+    ),
 }
 """paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
 BASELINES = ("sgd", "dp3", "dp3-crop", "dp3-crop-px1")
 """What main, region and camera compare (`--presets` picks among them). dp3-crop-px1 is dp3-crop without sgdapp's
 2-pixel stride, which under uniform sampling thins the 128x128 frame's few object pixels too."""
+STUDIES = ("sgd-fixed-bg",)
+"""Main-table variants of our own method, on the tasks they apply to: `sgd-fixed-bg` trains sgd with
+the bodies that never move (`TaskSpec.fixed`: pick-place-wall's wall, stick-pull's thermos,
+sweep-into's goal) as background, to test whether such a body's share of the points becomes the
+landmark the policy steers by."""
+
+
+def applies(preset: str, task: str) -> bool:
+    return preset != "sgd-fixed-bg" or bool(TASKS[task].fixed)
 
 
 def sgdapp() -> list[str]:
@@ -90,7 +104,7 @@ def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scal
         for exp in experiments:
             for seed in seeds:
                 if exp == "main":
-                    cells += [Cell(exp, task, p, seed, "k=1") for p in BASELINES]
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in (*BASELINES, *STUDIES) if applies(p, task)]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
                               for k in region_scales if k != 1.0 for p in BASELINES]
@@ -246,6 +260,12 @@ def markdown(table: dict) -> str:
                     paper = (f"paper: {PAPER_MEANS[preset]}% over all 11" if preset in PAPER_MEANS else
                              f"the paper's DP3, which crops: {PAPER_MEANS['dp3']}% over all 11")
                     lines.append(f"- {preset}: mean {mean:.1f}% over {len(rs)} of 11 tasks ({paper}).")
+            for preset in STUDIES:
+                rs = {r["task"]: r["mean_success"] for r in rows if r["preset"] == preset}
+                sgd = {r["task"]: r["mean_success"] for r in rows if r["preset"] == "sgd" and r["task"] in rs}
+                if rs and sgd:
+                    lines.append(f"- {preset}: mean {100 * sum(rs[t] for t in sgd) / len(sgd):.1f}% against sgd's "
+                                 f"{100 * sum(sgd.values()) / len(sgd):.1f}% on the same {len(sgd)} task(s).")
             lines.append("")
     return "\n".join(lines)
 
@@ -274,7 +294,7 @@ def main() -> None:
     ap.add_argument("--train-args", default="--lr 5e-4 --points 256 --threads 1",
                     help="extra sgdapp train flags (default %(default)r)")
     ap.add_argument("--region-scales", default="2,4,6")
-    ap.add_argument("--presets", default=",".join(BASELINES),
+    ap.add_argument("--presets", default=",".join((*BASELINES, *STUDIES)),
                     help="run only these presets' (or variants') cells (default %(default)s)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()

@@ -87,12 +87,15 @@ class Variant:
     this module's TASK_CROPS.get(task, WORKSPACE_CROP)."""
     flags: tuple[str, ...] = ()
     """Further `sgdapp train` flags, the same for every task (e.g. `--pixel-stride=1`)."""
+    flags_of: Callable[[str], Sequence[str]] | None = None
+    """Task -> further flags that depend on the task (e.g. which labels are background)."""
 
     def train_flags(self, task: str) -> tuple[str, ...]:
+        by_task = tuple(self.flags_of(task)) if self.flags_of is not None else ()
         if not self.crop_by_task:
-            return self.flags
+            return (*self.flags, *by_task)
         box = self.crop_of(task) if self.crop_of is not None else TASK_CROPS.get(task, WORKSPACE_CROP)
-        return (f"--crop={','.join(f'{v:g}' for v in box)}", *self.flags)
+        return (f"--crop={','.join(f'{v:g}' for v in box)}", *self.flags, *by_task)
 
 
 VARIANTS = {

@@ -42,6 +42,10 @@ class SGPConfig:
     robot_mode: RobotLabel = "background"
     """What the sim's oracle robot label becomes. `background` matches the click-mask path,
     which only has 0..N, so a policy trained on oracle labels deploys on clicked masks."""
+    background_labels: tuple[int, ...] = ()
+    """Object labels that join the background: a masked or rendered body whose position never
+    changes (a fixed wall) tells the policy nothing about where to go, yet with category sampling
+    it takes an object's share of the points and can become the landmark the policy steers by."""
     crop_min: tuple[float, float, float] = (-1.0, -1.0, -1.0)
     crop_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Workspace box in the reference frame (metres); points outside are dropped."""
@@ -68,6 +72,8 @@ class SGPConfig:
         _check(all(a < b for a, b in zip(self.crop_min, self.crop_max, strict=True)), "crop_min < crop_max")
         _check(0 <= self.min_depth < self.max_depth, "0 <= min_depth < max_depth")
         _check(self.pixel_stride >= 1, "pixel_stride must be >= 1")
+        _check(all(1 <= b < self.robot_label for b in self.background_labels),
+               f"background_labels must be object labels (1..{self.robot_label - 1})")
 
 
 @dataclass

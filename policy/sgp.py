@@ -62,9 +62,10 @@ def to_reference(points: np.ndarray, rotation: np.ndarray, origin: np.ndarray) -
 
 def label_table(cfg: SGPConfig, max_raw: int) -> np.ndarray:
     """Lookup raw label -> category index; -1 = drop (robot_mode 'drop'), -2 = not allowed."""
-    lut = np.full(max(max_raw, cfg.robot_label) + 1, -2, np.int64)
+    lut = np.full(max(max_raw, cfg.robot_label, *cfg.background_labels) + 1, -2, np.int64)
     lut[: cfg.n_objects + 1] = np.arange(cfg.n_objects + 1)
     lut[cfg.robot_label] = {"background": 0, "category": cfg.n_objects + 1, "drop": -1}[cfg.robot_mode]
+    lut[list(cfg.background_labels)] = 0
     return lut
 
 

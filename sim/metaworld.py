@@ -46,10 +46,18 @@ class TaskSpec:
     env_name: str  # MetaWorld's name, without "-goal-observable"
     objects: tuple[str, ...]  # labelled bodies, label 1..N in this order
     goal_sites: tuple[str, ...] = ()  # goal markers (sites) labelled after the bodies
+    fixed: tuple[str, ...] = ()
+    """Labelled bodies or sites at the same place in every scene (measured over reset seeds)."""
 
     @property
     def n_labels(self) -> int:
         return len(self.objects) + len(self.goal_sites)
+
+    @property
+    def fixed_labels(self) -> tuple[int, ...]:
+        """The labels of `fixed`, for `sgdapp train --background-labels`."""
+        names = (*self.objects, *self.goal_sites)
+        return tuple(names.index(n) + 1 for n in self.fixed)
 
 
 TASKS: dict[str, TaskSpec] = {
@@ -57,13 +65,13 @@ TASKS: dict[str, TaskSpec] = {
     "disassemble": TaskSpec("disassemble-v3", ("RoundNut", "peg")),
     "coffee-pull": TaskSpec("coffee-pull-v3", ("obj", "coffee_machine"), ("mug_goal",)),
     "soccer": TaskSpec("soccer-v3", ("soccer_ball", "goal_whole")),
-    "sweep-into": TaskSpec("sweep-into-v3", ("obj",), ("goal",)),
+    "sweep-into": TaskSpec("sweep-into-v3", ("obj",), ("goal",), fixed=("goal",)),
     "hand-insert": TaskSpec("hand-insert-v3", ("obj",), ("goal",)),
     "pick-place": TaskSpec("pick-place-v3", ("obj",), ("goal",)),
     "push": TaskSpec("push-v3", ("obj",), ("goal",)),
     "shelf-place": TaskSpec("shelf-place-v3", ("obj", "shelf")),
-    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object"), ("goal",)),
-    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall"), ("goal",)),
+    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object"), ("goal",), fixed=("object",)),
+    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall"), ("goal",), fixed=("wall",)),
 }
 """The paper's 11 MetaWorld tasks by our names. MetaWorld draws a task's goal as a small
 opaque site (a 2 cm sphere); it is rendered, as in DP3's point clouds, and labelled as a task

@@ -118,6 +118,27 @@ def test_seeding_is_deterministic(push):
     assert np.linalg.norm(a[1] - b[1]) > 1e-4
 
 
+@pytest.mark.parametrize("task", ["pick-place-wall", "stick-pull", "sweep-into", "shelf-place", "coffee-pull"])
+def test_fixed_bodies_are_the_ones_that_never_move(task):
+    """TaskSpec.fixed is what the simulator does: those bodies stay put between scenes, the rest move."""
+    from sgdapp.sim.metaworld import TASKS
+
+    env = MetaWorldEnv(task)
+    try:
+        scenes = []
+        for s in range(4):
+            env.reset(s)
+            scenes.append(env.object_positions())
+    finally:
+        env.close()
+    spec = TASKS[task]
+    for name in scenes[0]:
+        spread = np.ptp(np.stack([p[name] for p in scenes]), axis=0).max()
+        assert (spread < 1e-6) == (name in spec.fixed), (name, spread)
+    names = (*spec.objects, *spec.goal_sites)
+    assert [names[i - 1] for i in spec.fixed_labels] == list(spec.fixed)
+
+
 def start_xy(env: MetaWorldEnv, seed: int) -> np.ndarray:
     env.reset(seed)
     return env.object_positions()["obj"][:2].copy()
@@ -350,6 +371,12 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     preset, flags = bench.train_preset_and_flags("dp3-crop-px1", "push", bench.VARIANTS)
     assert preset == "dp3" and flags == (bench.train_preset_and_flags("dp3-crop", "push", bench.VARIANTS)[1][0],
                                          "--pixel-stride=1")
+    # sgd-fixed-bg: sgd with the fixed bodies' labels as background, only where a task has one
+    assert bench.train_preset_and_flags("sgd-fixed-bg", "pick-place-wall", bench.VARIANTS) == (
+        "sgd", ("--background-labels=2",))
+    main_keys = {c.key for c in bench.plan(["main"], ["pick-place-wall", "push"], [0], [4.0])}
+    assert "main/pick-place-wall_sgd-fixed-bg_s0_k=1" in main_keys
+    assert not any("fixed-bg" in k for k in main_keys if "/push_" in k)
     # the stand-in's own dp3-crop keeps its box
     stand_in = sys.modules["paper_tables"]  # the module benchmarks/metaworld.py reuses
     assert stand_in.train_preset_and_flags("dp3-crop", "push")[1] == ("--crop=0.22,-0.42,0.001,0.75,0.42,0.45",)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from sgdapp.policy.config import SGPConfig
+from sgdapp.policy.config import ConfigError, SGPConfig
 from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
 from sgdapp.policy.pointcloud import backproject
 from sgdapp.policy.sgp import gripper_yaw, observation_cloud
@@ -94,6 +94,26 @@ def test_absent_object_shares_go_to_present_categories():
     labels[labels == 1] = 0
     c = observation_cloud(depth, labels, K, T, h, SGPConfig(n_points=90), rng())
     assert np.bincount(c.labels).tolist() == [90]
+
+
+def test_background_labels_join_category_zero_and_keep_their_pixels():
+    depth, labels, K, T, h = scene()
+    wall = labels == 0
+    wall[: wall.shape[0] // 4] = False  # a second object: part of the background, relabelled 2
+    labels = labels.copy()
+    labels[wall] = 2
+    both = observation_cloud(depth, labels, K, T, h, SGPConfig(n_points=90, n_objects=2), rng())
+    assert np.bincount(both.labels).tolist() == [30, 30, 30]
+    cfg = SGPConfig(n_points=90, n_objects=2, background_labels=(2,))
+    folded = observation_cloud(depth, labels, K, T, h, cfg, rng())
+    assert np.bincount(folded.labels, minlength=3).tolist() == [45, 45, 0]  # the wall's share went to the box
+    # the same points as with the wall's pixels labelled background from the start
+    plain = labels.copy()
+    plain[plain == 2] = 0
+    ref = observation_cloud(depth, plain, K, T, h, SGPConfig(n_points=90, n_objects=2), rng())
+    np.testing.assert_array_equal(folded.points, ref.points)
+    with pytest.raises(ConfigError, match="background_labels"):
+        SGPConfig(background_labels=(0,)).validate()
 
 
 def test_uniform_sampling_is_farthest_point():

@@ -247,6 +247,18 @@ def test_pixel_stride_is_checked_and_saved(dataset, tmp_path, capsys):
     assert json.loads((ckpt / "config.json").read_text())["sgp"]["pixel_stride"] == 1
 
 
+def test_background_labels_are_checked_and_saved(dataset, tmp_path, capsys):
+    ckpt = tmp_path / "ckpt"
+    base = ["train", str(dataset), "--out", str(ckpt), "--steps", "2", "--batch", "8"]
+    base += ["--points", "64", "--device", "cpu", "--threads", "1"]
+    with pytest.raises(SystemExit):
+        main([*base, "--background-labels", "0"])
+    assert "object labels" in capsys.readouterr().err
+    assert main([*base, "--background-labels", "1"]) == 0
+    assert "labels [1] as background" in capsys.readouterr().out
+    assert json.loads((ckpt / "config.json").read_text())["sgp"]["background_labels"] == [1]
+
+
 def test_crop_is_saved_keys_the_cache_and_crops_at_inference(dataset, tmp_path, capsys):
     from sgdapp.app.training import prepare_frames, usable_entries
     from sgdapp.policy.config import SGPConfig

@@ -14,7 +14,7 @@ DEFAULT_STEPS = 3000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from sgdapp.app.arg_types import crop_box
+    from sgdapp.app.arg_types import crop_box, label_list
     from sgdapp.policy.presets import DEFAULT_PRESET, DEFAULT_SIZE, METHOD_PRESETS, SIZES
 
     p = subparsers.add_parser(
@@ -58,6 +58,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="use every k-th background pixel in both directions before sampling (default: the preset's, 2; "
         "object pixels are all kept with category sampling, but uniform sampling thins them too: use 1 for "
         "small frames such as MetaWorld's 128x128); stored in the checkpoint",
+    )
+    p.add_argument(
+        "--background-labels",
+        type=label_list,
+        metavar="L[,L...]",
+        help="object labels to treat as background, e.g. a fixed wall that carries no information about "
+        "where to go but would take an object's share of the points (default: none); stored in the checkpoint",
     )
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--seed", type=int, default=0)
@@ -121,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
             cfg.sgp.crop_min, cfg.sgp.crop_max = args.crop
         if args.pixel_stride:
             cfg.sgp.pixel_stride = args.pixel_stride
+        if args.background_labels:
+            cfg.sgp.background_labels = args.background_labels
         cfg.validate()
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
@@ -128,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"dataset: {len(entries)} episodes, {sum(e.frames for e in entries)} frames; preset {args.preset}, "
         f"size {args.size}, crop {crop_text(cfg)}, pixel stride {cfg.sgp.pixel_stride}"
+        + (f", labels {list(cfg.sgp.background_labels)} as background" if cfg.sgp.background_labels else "")
     )
     frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
     samples = make_samples(frames, cfg)

@@ -1,0 +1,110 @@
+"""Where MetaWorld episodes fail: the policy and the scripted expert on the same evaluation scenes.
+
+    .venv-mw/bin/python scripts/metaworld_failures.py --ckpt CKPT --task pick-place-wall [--episodes 8]
+
+For each evaluation seed (the same ones `sgdapp metaworld eval --seed S` uses) it runs the
+checkpoint and then MetaWorld's scripted expert, and prints per episode: success and steps, whether
+the hand came near the object (`near_object`), whether it lifted it (`grasp_success`), the closest
+the object came to the goal (`obj_to_target`, success is <= 7 cm) and where the object ended. A
+policy that never grasps fails differently from one that grasps and misses the goal, and a scene
+the expert also fails says the task, not the policy, is the limit there.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+
+import numpy as np
+from sgdapp.app.metaworld_run import rollout
+from sgdapp.app.seeds import eval_seeds
+from sgdapp.sim.metaworld import MetaWorldConfig, MetaWorldEnv
+
+
+@dataclass
+class Trace:
+    """What one episode did, from MetaWorld's per-step info."""
+
+    near_step: int | None = None
+    grasp_step: int | None = None
+    min_obj_to_target: float = float("inf")
+    obj_start: np.ndarray | None = None
+    obj_end: np.ndarray | None = None
+    max_tcp_z: float = -float("inf")
+    goal: np.ndarray | None = None
+    closures: list[float] = field(default_factory=list)
+
+    def __call__(self, env: MetaWorldEnv) -> None:
+        info = env.last_info
+        if info.get("near_object") and self.near_step is None:
+            self.near_step = env.steps
+        if info.get("grasp_success") and self.grasp_step is None:
+            self.grasp_step = env.steps
+        if "obj_to_target" in info:
+            self.min_obj_to_target = min(self.min_obj_to_target, float(info["obj_to_target"]))
+        pos = env.object_positions()
+        first = next(iter(pos.values()))
+        if self.obj_start is None:
+            self.obj_start = first.copy()
+        self.obj_end = first.copy()
+        self.goal = np.asarray(env.env._target_pos, float).copy()
+        self.max_tcp_z = max(self.max_tcp_z, float(env.tcp()[2, 3]))
+        self.closures.append(env.gripper_opening())
+
+
+class ExpertPolicy:
+    """MetaWorld's scripted policy behind the `rollout` interface (one action per chunk)."""
+
+    class cfg:  # noqa: N801 - mirrors Policy.cfg
+        n_obs_steps = 1
+
+    def __init__(self, env: MetaWorldEnv) -> None:
+        self.env = env
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, history) -> np.ndarray:
+        a = self.env.expert_action()
+        return np.array([[*a.delta_xyz, a.gripper]])
+
+
+def describe(name: str, ep, tr: Trace) -> str:
+    fmt = lambda v: "-" if v is None else f"{v:>3d}"  # noqa: E731
+    end = "" if tr.obj_end is None else " ".join(f"{v:+.3f}" for v in tr.obj_end)
+    goal = "" if tr.goal is None else " ".join(f"{v:+.3f}" for v in tr.goal)
+    return (f"  {name:7s} {'ok  ' if ep.success else 'FAIL'} {ep.steps:3d} steps | near {fmt(tr.near_step)} "
+            f"grasp {fmt(tr.grasp_step)} | min obj-goal {100 * tr.min_obj_to_target:5.1f} cm | "
+            f"max tcp z {tr.max_tcp_z:.3f} | obj end [{end}] goal [{goal}] | max closure {max(tr.closures):.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0, help="evaluation seed, as `sgdapp metaworld eval --seed`")
+    ap.add_argument("--region-scale", type=float, default=1.0)
+    args = ap.parse_args()
+
+    from sgdapp.policy.inference import Policy
+
+    policy = Policy.from_checkpoint(args.ckpt, threads=1, seed=args.seed)
+    env = MetaWorldEnv(args.task, MetaWorldConfig(region_scale=args.region_scale))
+    expert = ExpertPolicy(env)
+    wins = {"policy": 0, "expert": 0}
+    try:
+        for s in eval_seeds(args.seed, args.episodes):
+            print(f"seed {s}")
+            for name, pol in (("policy", policy), ("expert", expert)):
+                tr = Trace()
+                ep = rollout(env, pol, s, on_step=tr)
+                wins[name] += ep.success
+                print(describe(name, ep, tr), flush=True)
+    finally:
+        env.close()
+    print(f"{args.task}: policy {wins['policy']}/{args.episodes}, expert {wins['expert']}/{args.episodes}")
+
+
+if __name__ == "__main__":
+    main()
