@@ -153,18 +153,47 @@ def rollout(env: MetaWorldEnv, policy, seed: int, on_step: Callable[[MetaWorldEn
     return MWEpisode(seed, env.success, env.steps, error, times[len(times) // 2] if times else None)
 
 
-def evaluate(checkpoint: str | Path, task: str, episodes: int = 20, seed: int = 0,
+class ExpertPolicy:
+    """MetaWorld's scripted policy (the demonstrator) behind the policy interface `rollout` uses,
+    one action per chunk: its success on the evaluation scenes is the ceiling of its demos."""
+
+    class cfg:  # noqa: N801 - read like Policy.cfg
+        n_obs_steps = 1
+
+    def __init__(self, env: MetaWorldEnv) -> None:
+        self.env = env
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, history) -> np.ndarray:
+        return self.env.expert_action().as_array()[None]
+
+
+EXPERT = "expert (metaworld.policies)"
+"""`MWEvalReport.checkpoint` of the scripted expert's evaluation."""
+
+
+def evaluate(checkpoint: str | Path | None, task: str, episodes: int = 20, seed: int = 0,
              config: MetaWorldConfig | None = None, demo_seeds: list[int] | None = None,
              log=print) -> MWEvalReport:
-    """Success rate of a checkpoint over `episodes` evaluation seeds, with a Wilson 95% interval."""
-    from sgdapp.policy.inference import Policy
-
+    """Success rate of a checkpoint (None: the scripted expert) over `episodes` evaluation seeds,
+    with a Wilson 95% interval."""
     cfg = config or MetaWorldConfig()
     seeds = eval_seeds(seed, episodes)
     if demo_seeds:
         check_disjoint(demo_seeds, seeds)
-    policy = Policy.from_checkpoint(checkpoint, threads=1, seed=seed)
     env = MetaWorldEnv(task, cfg)
+    if checkpoint is None:
+        policy = ExpertPolicy(env)
+    else:
+        from sgdapp.policy.inference import Policy
+
+        try:
+            policy = Policy.from_checkpoint(checkpoint, threads=1, seed=seed)
+        except BaseException:
+            env.close()
+            raise
     reports: list[MWEpisode] = []
     t0 = time.perf_counter()
     try:
@@ -177,10 +206,12 @@ def evaluate(checkpoint: str | Path, task: str, episodes: int = 20, seed: int = 
         env.close()
     k = sum(r.success for r in reports)
     lo, hi = wilson_interval(k, len(reports))
-    return MWEvalReport(task=task, checkpoint=str(checkpoint), episodes=len(reports), successes=k,
+    source = EXPERT if checkpoint is None else str(checkpoint)
+    return MWEvalReport(task=task, checkpoint=source, episodes=len(reports), successes=k,
                         success_rate=k / len(reports), ci95_low=lo, ci95_high=hi, region_scale=cfg.region_scale,
                         camera_offset=list(cfg.camera_offset), max_steps=cfg.max_steps, seeds=seeds,
                         per_episode=[asdict(r) for r in reports], wall_s=time.perf_counter() - t0)
 
 
-__all__ = ["EPISODE_STEPS", "DemoReport", "MWEvalReport", "evaluate", "record_demos", "rollout"]
+__all__ = ["EPISODE_STEPS", "EXPERT", "DemoReport", "ExpertPolicy", "MWEvalReport", "evaluate", "record_demos",
+           "rollout"]

@@ -89,6 +89,11 @@ sweep-into's goal) as background, to test whether such a body's share of the poi
 landmark the policy steers by."""
 
 
+EXPERT = "expert"
+"""Main-table row of MetaWorld's scripted policy on the same evaluation scenes (no training): the
+demonstrator's own success, the ceiling of what its demos can teach."""
+
+
 def applies(preset: str, task: str) -> bool:
     return preset != "sgd-fixed-bg" or bool(TASKS[task].fixed)
 
@@ -104,7 +109,8 @@ def plan(experiments: list[str], tasks: list[str], seeds: list[int], region_scal
         for exp in experiments:
             for seed in seeds:
                 if exp == "main":
-                    cells += [Cell(exp, task, p, seed, "k=1") for p in (*BASELINES, *STUDIES) if applies(p, task)]
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in (EXPERT, *BASELINES, *STUDIES)
+                              if applies(p, task)]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
                               for k in region_scales if k != 1.0 for p in BASELINES]
@@ -162,10 +168,15 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     path = cell.path(budget, CELLS)
     if path.exists():
         return json.loads(path.read_text())
-    ckpt, train_s, stats = ensure_checkpoint(cell.task, cell.preset, cell.seed, budget)
+    if cell.preset == EXPERT:
+        ensure_demos(cell.task, budget)  # its seeds are checked disjoint from the evaluation's
+        ckpt, train_s, stats, who = None, 0.0, {"params_M": None, "steps_per_s": None}, ["--expert"]
+    else:
+        ckpt, train_s, stats = ensure_checkpoint(cell.task, cell.preset, cell.seed, budget)
+        who = ["--ckpt", str(ckpt)]
     out = WORK / "eval" / f"{cell.key}.json"
     offset = ",".join(f"{v:g}" for v in cell.camera_offset)
-    _run([*sgdapp(), "metaworld", "eval", "--ckpt", str(ckpt), "--task", cell.task, "--episodes", str(episodes),
+    _run([*sgdapp(), "metaworld", "eval", *who, "--task", cell.task, "--episodes", str(episodes),
           "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
           "--demos", str(WORK / "data" / cell.task), "--out", str(out)],
          WORK / "logs" / f"eval_{cell.key.replace('/', '_')}.log")
@@ -175,7 +186,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
         preset, flags = train_preset_and_flags(cell.preset, cell.task, VARIANTS)
         variant = {"variant": {"preset": preset, "train_flags": list(flags)}}
     result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, **stats,
-              "checkpoint": str(ckpt), **variant, "machine": machine(),
+              "checkpoint": str(ckpt) if ckpt else report["checkpoint"], **variant, "machine": machine(),
               **{k: report[k] for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high",
                                         "seeds", "max_steps", "wall_s")}}
     write_json_atomic(path, result)
@@ -247,10 +258,10 @@ def markdown(table: dict) -> str:
             train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
             rates = [s for s in r["steps_per_s"] if s]
             sps = f"{sum(rates) / len(rates):.2f}" if rates else "?"
+            training = (f"{r['budget']['steps']} x {r['budget']['batch']} | {train_min:.1f} | {sps}"
+                        if r["preset"] != EXPERT else "scripted, no training | - | -")
             lines.append(f"| {r['task']} | {preset_label(r, VARIANTS)} | {r['setting']} | "
-                         f"{100 * r['mean_success']:.1f} | {succ} | "
-                         f"{ci} | {r['seeds']} | {r['budget']['steps']} x {r['budget']['batch']} | {train_min:.1f} "
-                         f"| {sps} |")
+                         f"{100 * r['mean_success']:.1f} | {succ} | {ci} | {r['seeds']} | {training} |")
         lines.append("")
         if exp == "main":
             for preset in BASELINES:
@@ -260,6 +271,10 @@ def markdown(table: dict) -> str:
                     paper = (f"paper: {PAPER_MEANS[preset]}% over all 11" if preset in PAPER_MEANS else
                              f"the paper's DP3, which crops: {PAPER_MEANS['dp3']}% over all 11")
                     lines.append(f"- {preset}: mean {mean:.1f}% over {len(rs)} of 11 tasks ({paper}).")
+            experts = {r["task"]: r["mean_success"] for r in rows if r["preset"] == EXPERT}
+            if experts:
+                lines.append(f"- expert (MetaWorld's scripted policy, the demonstrator, on the same scenes): mean "
+                             f"{100 * sum(experts.values()) / len(experts):.1f}% over {len(experts)} of 11 tasks.")
             for preset in STUDIES:
                 rs = {r["task"]: r["mean_success"] for r in rows if r["preset"] == preset}
                 sgd = {r["task"]: r["mean_success"] for r in rows if r["preset"] == "sgd" and r["task"] in rs}

@@ -16,7 +16,7 @@ import argparse
 from dataclasses import dataclass, field
 
 import numpy as np
-from sgdapp.app.metaworld_run import rollout
+from sgdapp.app.metaworld_run import ExpertPolicy, rollout
 from sgdapp.app.seeds import eval_seeds
 from sgdapp.sim.metaworld import MetaWorldConfig, MetaWorldEnv
 
@@ -50,23 +50,6 @@ class Trace:
         self.goal = np.asarray(env.env._target_pos, float).copy()
         self.max_tcp_z = max(self.max_tcp_z, float(env.tcp()[2, 3]))
         self.closures.append(env.gripper_opening())
-
-
-class ExpertPolicy:
-    """MetaWorld's scripted policy behind the `rollout` interface (one action per chunk)."""
-
-    class cfg:  # noqa: N801 - mirrors Policy.cfg
-        n_obs_steps = 1
-
-    def __init__(self, env: MetaWorldEnv) -> None:
-        self.env = env
-
-    def reset(self) -> None:
-        pass
-
-    def act(self, history) -> np.ndarray:
-        a = self.env.expert_action()
-        return np.array([[*a.delta_xyz, a.gripper]])
 
 
 def describe(name: str, ep, tr: Trace) -> str:

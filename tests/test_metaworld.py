@@ -234,6 +234,23 @@ def test_demos_train_and_evaluate_on_disjoint_seeds(demos, checkpoint):
         evaluate(checkpoint, "push", episodes=1, config=MetaWorldConfig(max_steps=2), demo_seeds=rep.seeds)
 
 
+def test_the_expert_evaluates_on_the_same_scenes_through_the_cli(tmp_path, capsys):
+    """`--expert` rolls MetaWorld's scripted policy through our rollout and action conversion: it
+    solves push (its demos always do), on the evaluation seeds a checkpoint gets."""
+    from sgdapp.app.cli import main
+    from sgdapp.app.metaworld_run import EXPERT
+    from sgdapp.app.seeds import eval_seeds
+
+    out = tmp_path / "expert.json"
+    assert main(["metaworld", "eval", "--expert", "--task", "push", "--episodes", "2", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["checkpoint"] == EXPERT and rep["seeds"] == eval_seeds(0, 2)
+    assert rep["successes"] == 2 and all(e["steps"] < 200 for e in rep["per_episode"])
+    with pytest.raises(SystemExit):
+        main(["metaworld", "eval", "--expert", "--ckpt", str(tmp_path), "--task", "push"])
+    assert "not allowed with" in capsys.readouterr().err
+
+
 def in_box(pts: np.ndarray, box) -> np.ndarray:
     box = np.asarray(box, np.float32)
     return np.all((pts >= box[:3]) & (pts <= box[3:]), axis=1)
@@ -376,6 +393,8 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
         "sgd", ("--background-labels=2",))
     main_keys = {c.key for c in bench.plan(["main"], ["pick-place-wall", "push"], [0], [4.0])}
     assert "main/pick-place-wall_sgd-fixed-bg_s0_k=1" in main_keys
+    assert {"main/push_expert_s0_k=1", "main/pick-place-wall_expert_s0_k=1"} <= main_keys  # no other study has one
+    assert not any("_expert_" in k for k in keys if not k.startswith("main/"))
     assert not any("fixed-bg" in k for k in main_keys if "/push_" in k)
     # the stand-in's own dp3-crop keeps its box
     stand_in = sys.modules["paper_tables"]  # the module benchmarks/metaworld.py reuses
@@ -389,3 +408,8 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     assert "| push | dp3 | k=1 | 5.0 | 1/20 |" in md
     assert "| push | dp3-crop: DP3 with a workspace crop (preset dp3, --crop=-0.65,0.25,0.001,0.65,0.975,0.45) |" in md
     assert "- dp3-crop: mean 25.0% over 1 of 11 tasks (the paper's DP3, which crops: 48.7% over all 11)." in md
+    expert = {**row, "preset": "expert", "successes": [19], "mean_success": 0.95, "train_wall_s": [0.0],
+              "steps_per_s": [None], "params_M": None}
+    md = bench.markdown({"main": [expert, row]})
+    assert "| push | expert | k=1 | 95.0 | 19/20 | 10-50 | [0] | scripted, no training | - | - |" in md
+    assert "- expert (MetaWorld's scripted policy, the demonstrator, on the same scenes): mean 95.0% over 1" in md

@@ -1,8 +1,9 @@
 """`sgdapp metaworld record|eval`: the MetaWorld benchmark (needs the .venv-mw environment).
 
 `record` writes scripted expert demos to a dataset that `sgdapp train` reads unchanged;
-`eval` rolls a checkpoint out on evaluation seeds. MetaWorld is imported only when a
-subcommand runs, so the main environment (without it) still lists the command.
+`eval` rolls a checkpoint (or, with --expert, the scripted policy) out on evaluation seeds.
+MetaWorld is imported only when a subcommand runs, so the main environment (without it) still
+lists the command.
 """
 
 from __future__ import annotations
@@ -29,7 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--first-seed", type=int, default=0, help="first demo seed (demo seeds count up from here)")
     r.set_defaults(func=cmd_record)
     e = mw.add_parser("eval", help="closed-loop rollouts of a checkpoint on evaluation seeds")
-    e.add_argument("--ckpt", required=True, type=Path)
+    who = e.add_mutually_exclusive_group(required=True)
+    who.add_argument("--ckpt", type=Path, help="checkpoint folder (from `sgdapp train`)")
+    who.add_argument("--expert", action="store_true",
+                     help="MetaWorld's scripted policy instead: the demonstrator's own success on these scenes")
     e.add_argument("--task", required=True)
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--seed", type=int, default=0, help="evaluation seed (selects a disjoint set of scenes)")
@@ -77,7 +81,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     _check_task(args.task, mw)
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
-    if not args.ckpt.is_dir():
+    if args.ckpt is not None and not args.ckpt.is_dir():
         raise CliError(f"checkpoint folder {args.ckpt} does not exist")
     demo_seeds = None
     if args.demos is not None:
@@ -87,7 +91,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     cfg = mw.MetaWorldConfig(region_scale=args.region_scale, camera_offset=tuple(args.camera_offset),
                              max_steps=args.steps or mw.EPISODE_STEPS)
     try:
-        rep = run.evaluate(args.ckpt, args.task, args.episodes, args.seed, cfg, demo_seeds=demo_seeds)
+        rep = run.evaluate(None if args.expert else args.ckpt, args.task, args.episodes, args.seed, cfg,
+                           demo_seeds=demo_seeds)
     except PolicyError as exc:
         raise CliError(f"cannot evaluate {args.ckpt}: {exc}") from None
     report = asdict(rep)
