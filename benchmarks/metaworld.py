@@ -200,13 +200,15 @@ def load_cells() -> list[dict]:
 
 
 def aggregate(results: list[dict]) -> dict:
-    """Mean success over training seeds per (experiment, task, preset, setting)."""
+    """Mean success over training seeds per (experiment, task, preset, setting, budget): cells of
+    another training budget are rows of their own, never averaged in as if they were seeds."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
-        c = r["cell"]
-        groups.setdefault((c["experiment"], c["task"], c["preset"], c["setting"]), []).append(r)
+        c, b = r["cell"], r["budget"]
+        budget = (b["steps"], b["batch"], tuple(b.get("train_args", ())))
+        groups.setdefault((c["experiment"], c["task"], c["preset"], c["setting"], budget), []).append(r)
     table: dict[str, list[dict]] = {}
-    for (exp, task, preset, setting), rs in sorted(groups.items()):
+    for (exp, task, preset, setting, _), rs in sorted(groups.items()):
         rates = [r["success_rate"] for r in rs]
         table.setdefault(exp, []).append({
             "task": task, "preset": preset, "setting": setting, "seeds": sorted(r["cell"]["seed"] for r in rs),
@@ -264,24 +266,44 @@ def markdown(table: dict) -> str:
                          f"{100 * r['mean_success']:.1f} | {succ} | {ci} | {r['seeds']} | {training} |")
         lines.append("")
         if exp == "main":
-            for preset in BASELINES:
-                rs = [r for r in rows if r["preset"] == preset]
-                if rs:
-                    mean = 100 * sum(r["mean_success"] for r in rs) / len(rs)
-                    paper = (f"paper: {PAPER_MEANS[preset]}% over all 11" if preset in PAPER_MEANS else
-                             f"the paper's DP3, which crops: {PAPER_MEANS['dp3']}% over all 11")
-                    lines.append(f"- {preset}: mean {mean:.1f}% over {len(rs)} of 11 tasks ({paper}).")
-            experts = {r["task"]: r["mean_success"] for r in rows if r["preset"] == EXPERT}
-            if experts:
-                lines.append(f"- expert (MetaWorld's scripted policy, the demonstrator, on the same scenes): mean "
-                             f"{100 * sum(experts.values()) / len(experts):.1f}% over {len(experts)} of 11 tasks.")
-            for preset in STUDIES:
-                rs = {r["task"]: r["mean_success"] for r in rows if r["preset"] == preset}
-                sgd = {r["task"]: r["mean_success"] for r in rows if r["preset"] == "sgd" and r["task"] in rs}
-                if rs and sgd:
-                    lines.append(f"- {preset}: mean {100 * sum(rs[t] for t in sgd) / len(sgd):.1f}% against sgd's "
-                                 f"{100 * sum(sgd.values()) / len(sgd):.1f}% on the same {len(sgd)} task(s).")
-            lines.append("")
+            lines += mean_lines(rows)
+    return "\n".join(lines)
+
+
+def budget_text(b: dict) -> str:
+    return " ".join([f"{b['steps']} x {b['batch']}", *b.get("train_args", [])])
+
+
+def mean_lines(rows: list[dict]) -> list[str]:
+    """The main table's means, per training budget: each preset over the tasks it ran, beside sgd
+    on the same tasks (the paired comparison), and the paper's figure where it has one."""
+    by_budget: dict[str, list[dict]] = {}
+    for r in rows:
+        by_budget.setdefault(budget_text(r["budget"]), []).append(r)
+    lines: list[str] = []
+    for budget, rs in by_budget.items():
+        if len(by_budget) > 1:
+            lines.append(f"Budget {budget}:")
+        rate = {(r["preset"], r["task"]): r["mean_success"] for r in rs}
+        sgd = {t: v for (p, t), v in rate.items() if p == "sgd"}
+        for preset in (EXPERT, *BASELINES, *STUDIES):
+            mine = {t: v for (p, t), v in rate.items() if p == preset}
+            if not mine:
+                continue
+            name = ("expert (MetaWorld's scripted policy, the demonstrator, on the same scenes)"
+                    if preset == EXPERT else preset)
+            text = f"- {name}: mean {100 * sum(mine.values()) / len(mine):.1f}% over {len(mine)} of 11 tasks"
+            both = [t for t in mine if t in sgd]
+            if preset != "sgd" and both:
+                text += (f"; on those {len(both)} sgd has {100 * sum(sgd[t] for t in both) / len(both):.1f}% "
+                         f"against {100 * sum(mine[t] for t in both) / len(both):.1f}%")
+            if preset == "sgd":
+                text += f" (paper: {PAPER_MEANS['sgd']}% over all 11)"
+            elif preset in ("dp3-crop", "dp3-crop-px1"):
+                text += f" (the paper's DP3, which crops: {PAPER_MEANS['dp3']}% over all 11)"
+            lines.append(text + ".")
+        lines.append("")
+    return lines
     return "\n".join(lines)
 
 

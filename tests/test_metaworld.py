@@ -413,3 +413,22 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     md = bench.markdown({"main": [expert, row]})
     assert "| push | expert | k=1 | 95.0 | 19/20 | 10-50 | [0] | scripted, no training | - | - |" in md
     assert "- expert (MetaWorld's scripted policy, the demonstrator, on the same scenes): mean 95.0% over 1" in md
+
+
+def test_the_report_keeps_budgets_apart_and_pairs_the_means(bench):
+    def cell(task, preset, seed, rate, steps=1500):
+        return {"cell": {"experiment": "main", "task": task, "preset": preset, "setting": "k=1", "seed": seed},
+                "budget": {"steps": steps, "batch": 64, "train_args": ["--lr", "5e-4"]}, "episodes": 20,
+                "successes": int(20 * rate), "success_rate": rate, "ci95_low": 0.0, "ci95_high": 1.0,
+                "train_wall_s": 60.0, "steps_per_s": 2.0, "params_M": 3.62, "max_steps": 200}
+
+    results = [cell("push", "sgd", 0, 0.9), cell("push", "sgd", 1, 0.7), cell("push", "sgd", 0, 1.0, steps=3000),
+               cell("soccer", "sgd", 0, 0.5), cell("push", "dp3-crop-px1", 0, 0.4)]
+    rows = bench.aggregate(results)["main"]
+    push = sorted((r["budget"]["steps"], r["seeds"], r["mean_success"]) for r in rows
+                  if r["task"] == "push" and r["preset"] == "sgd")
+    assert push == [(1500, [0, 1], 0.8), (3000, [0], 1.0)]  # seeds averaged, budgets not
+    md = bench.markdown({"main": rows})
+    assert "Budget 1500 x 64 --lr 5e-4:" in md and "Budget 3000 x 64 --lr 5e-4:" in md
+    assert "- sgd: mean 65.0% over 2 of 11 tasks (paper: 97.6% over all 11)." in md
+    assert "- dp3-crop-px1: mean 40.0% over 1 of 11 tasks; on those 1 sgd has 80.0% against 40.0%" in md
