@@ -61,6 +61,46 @@ def describe(name: str, ep, tr: Trace) -> str:
             f"max tcp z {tr.max_tcp_z:.3f} | obj end [{end}] goal [{goal}] | max closure {max(tr.closures):.2f}")
 
 
+def heading_error_deg(policy, env: MetaWorldEnv, seed: int, n: int) -> float:
+    """Angle between the policy's and the expert's xy motion over the first `n` steps of a scene."""
+    obs = env.reset(seed)
+    policy.reset()
+    from sgdapp.app.rollout import observation_arrays
+
+    hist = [observation_arrays(obs)] * int(policy.cfg.n_obs_steps)
+    ours = np.asarray(policy.act(hist), float)[:n, :2].sum(axis=0)
+    theirs = np.zeros(2)
+    for _ in range(n):
+        a = env.expert_action()
+        theirs += a.delta_xyz[:2]
+        env.step(a)
+    cos = ours @ theirs / max(np.linalg.norm(ours) * np.linalg.norm(theirs), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def along_expert(policy, env: MetaWorldEnv, seed: int, every: int = 3) -> list[tuple[int, float, float]]:
+    """(step, heading error in degrees, gripper command difference) of the policy's next action
+    against the expert's, queried on the expert's own trajectory every `every` steps while the
+    expert moves more than 3 mm in xy: where along the task the policy stops acting like it."""
+    from collections import deque
+
+    from sgdapp.app.rollout import observation_arrays
+
+    obs = env.reset(seed)
+    policy.reset()
+    hist: deque = deque(maxlen=int(policy.cfg.n_obs_steps))
+    out = []
+    while not env.done and not env.success:
+        hist.append(observation_arrays(obs))
+        a = env.expert_action()
+        if env.steps % every == 0 and np.linalg.norm(a.delta_xyz[:2]) > 3e-3:
+            ours = np.asarray(policy.act(list(hist)), float)[0]
+            cos = ours[:2] @ a.delta_xyz[:2] / max(np.linalg.norm(ours[:2]) * np.linalg.norm(a.delta_xyz[:2]), 1e-12)
+            out.append((env.steps, float(np.degrees(np.arccos(np.clip(cos, -1, 1)))), abs(ours[3] - a.gripper)))
+        obs, _ = env.step(a)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", required=True)
@@ -68,6 +108,10 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed, as `sgdapp metaworld eval --seed`")
     ap.add_argument("--region-scale", type=float, default=1.0)
+    ap.add_argument("--first-actions", type=int, default=0, metavar="N",
+                    help="only compare the first N actions' heading with the expert's, per scene")
+    ap.add_argument("--along-expert", action="store_true",
+                    help="only query the policy along the expert's trajectory and print where it disagrees")
     args = ap.parse_args()
 
     from sgdapp.policy.inference import Policy
@@ -76,6 +120,32 @@ def main() -> None:
     env = MetaWorldEnv(args.task, MetaWorldConfig(region_scale=args.region_scale))
     expert = ExpertPolicy(env)
     wins = {"policy": 0, "expert": 0}
+    if args.along_expert:
+        rows: list[tuple[int, float, float]] = []
+        try:
+            for s in eval_seeds(args.seed, args.episodes):
+                rows += along_expert(policy, env, s)
+        finally:
+            env.close()
+        steps = np.array([r[0] for r in rows])
+        for lo in range(0, int(steps.max()) + 1, 20):
+            sel = [r for r in rows if lo <= r[0] < lo + 20]
+            if sel:
+                err = np.array([r[1] for r in sel])
+                grip = np.mean([r[2] for r in sel])
+                print(f"steps {lo:3d}-{lo + 19:3d}: {len(sel):3d} queries, heading error median {np.median(err):3.0f} "
+                      f"deg, over 45 deg {np.mean(err > 45):4.0%}, gripper difference {grip:.2f}")
+        return
+    if args.first_actions:
+        try:
+            errors = [heading_error_deg(policy, env, s, args.first_actions)
+                      for s in eval_seeds(args.seed, args.episodes)]
+        finally:
+            env.close()
+        print(f"{args.task} k={args.region_scale:g}: heading error over the first {args.first_actions} actions, "
+              f"median {np.median(errors):.0f} deg, over 30 deg in {np.mean(np.array(errors) > 30):.0%} of "
+              f"{len(errors)} scenes ({', '.join(f'{e:.0f}' for e in errors)})")
+        return
     try:
         for s in eval_seeds(args.seed, args.episodes):
             print(f"seed {s}")
