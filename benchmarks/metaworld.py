@@ -245,7 +245,11 @@ def markdown(table: dict) -> str:
              "the arm; the row shows each task's box). At 128x128 the puck covers ~6 pixels and the goal "
              "marker 1-4; dp3's 2-pixel stride (`SGPConfig.pixel_stride`) thins every pixel under uniform "
              "sampling, so dp3-crop's push cloud holds ~22 distinct points (0-1 on the puck, 0-1 on the goal; "
-             "~94 at full resolution), repeated up to 256.", ""]
+             "~94 at full resolution), repeated up to 256.", "",
+             "`expert` is MetaWorld's scripted policy on the same evaluation scenes, through the same rollout "
+             "(no training): the demonstrator whose successful runs are the demos, so the ceiling of what they "
+             "show. `sgd-fixed-bg` (a study, not a baseline) is sgd with the bodies that never move between scenes "
+             "(`TaskSpec.fixed`) trained as background (`--background-labels`).", ""]
     for exp, rows in table.items():
         params = rows[0].get("params_M")
         extras = sorted({" ".join(r["budget"].get("train_args", [])) for r in rows})
