@@ -183,17 +183,13 @@ def evaluate(checkpoint: str | Path | None, task: str, episodes: int = 20, seed:
     seeds = eval_seeds(seed, episodes)
     if demo_seeds:
         check_disjoint(demo_seeds, seeds)
+    if checkpoint is not None:  # loaded before the env exists, so a bad checkpoint leaves nothing open
+        from sgdapp.policy.inference import Policy
+
+        policy = Policy.from_checkpoint(checkpoint, threads=1, seed=seed)
     env = MetaWorldEnv(task, cfg)
     if checkpoint is None:
         policy = ExpertPolicy(env)
-    else:
-        from sgdapp.policy.inference import Policy
-
-        try:
-            policy = Policy.from_checkpoint(checkpoint, threads=1, seed=seed)
-        except BaseException:
-            env.close()
-            raise
     reports: list[MWEpisode] = []
     t0 = time.perf_counter()
     try:

@@ -75,7 +75,8 @@ VARIANTS = {
     "sgd-fixed-bg": Variant(
         "sgd",
         "SGD, fixed bodies as background",
-        flags_of=lambda task: (f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}",),
+        flags_of=lambda task: ((f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}",)
+                               if TASKS[task].fixed else ()),
     ),
 }
 """paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
@@ -95,7 +96,8 @@ demonstrator's own success, the ceiling of what its demos can teach."""
 
 
 def applies(preset: str, task: str) -> bool:
-    return preset != "sgd-fixed-bg" or bool(TASKS[task].fixed)
+    """A study runs only where it changes something: where its variant adds train flags."""
+    return preset not in STUDIES or bool(VARIANTS[preset].train_flags(task))
 
 
 def sgdapp() -> list[str]:

@@ -13,10 +13,12 @@ the expert also fails says the task, not the policy, is the limit there.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 from sgdapp.app.metaworld_run import ExpertPolicy, rollout
+from sgdapp.app.rollout import observation_arrays
 from sgdapp.app.seeds import eval_seeds
 from sgdapp.sim.metaworld import MetaWorldConfig, MetaWorldEnv
 
@@ -28,11 +30,10 @@ class Trace:
     near_step: int | None = None
     grasp_step: int | None = None
     min_obj_to_target: float = float("inf")
-    obj_start: np.ndarray | None = None
     obj_end: np.ndarray | None = None
     max_tcp_z: float = -float("inf")
     goal: np.ndarray | None = None
-    closures: list[float] = field(default_factory=list)
+    max_closure: float = 0.0
 
     def __call__(self, env: MetaWorldEnv) -> None:
         info = env.last_info
@@ -42,14 +43,10 @@ class Trace:
             self.grasp_step = env.steps
         if "obj_to_target" in info:
             self.min_obj_to_target = min(self.min_obj_to_target, float(info["obj_to_target"]))
-        pos = env.object_positions()
-        first = next(iter(pos.values()))
-        if self.obj_start is None:
-            self.obj_start = first.copy()
-        self.obj_end = first.copy()
+        self.obj_end = next(iter(env.object_positions().values())).copy()
         self.goal = np.asarray(env.env._target_pos, float).copy()
         self.max_tcp_z = max(self.max_tcp_z, float(env.tcp()[2, 3]))
-        self.closures.append(env.gripper_opening())
+        self.max_closure = max(self.max_closure, env.gripper_opening())
 
 
 def describe(name: str, ep, tr: Trace) -> str:
@@ -58,15 +55,19 @@ def describe(name: str, ep, tr: Trace) -> str:
     goal = "" if tr.goal is None else " ".join(f"{v:+.3f}" for v in tr.goal)
     return (f"  {name:7s} {'ok  ' if ep.success else 'FAIL'} {ep.steps:3d} steps | near {fmt(tr.near_step)} "
             f"grasp {fmt(tr.grasp_step)} | min obj-goal {100 * tr.min_obj_to_target:5.1f} cm | "
-            f"max tcp z {tr.max_tcp_z:.3f} | obj end [{end}] goal [{goal}] | max closure {max(tr.closures):.2f}")
+            f"max tcp z {tr.max_tcp_z:.3f} | obj end [{end}] goal [{goal}] | max closure {tr.max_closure:.2f}")
+
+
+def angle_deg(u: np.ndarray, v: np.ndarray) -> float:
+    """The angle between two xy motions, in degrees."""
+    cos = u @ v / max(np.linalg.norm(u) * np.linalg.norm(v), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def heading_error_deg(policy, env: MetaWorldEnv, seed: int, n: int) -> float:
     """Angle between the policy's and the expert's xy motion over the first `n` steps of a scene."""
     obs = env.reset(seed)
     policy.reset()
-    from sgdapp.app.rollout import observation_arrays
-
     hist = [observation_arrays(obs)] * int(policy.cfg.n_obs_steps)
     ours = np.asarray(policy.act(hist), float)[:n, :2].sum(axis=0)
     theirs = np.zeros(2)
@@ -74,18 +75,13 @@ def heading_error_deg(policy, env: MetaWorldEnv, seed: int, n: int) -> float:
         a = env.expert_action()
         theirs += a.delta_xyz[:2]
         env.step(a)
-    cos = ours @ theirs / max(np.linalg.norm(ours) * np.linalg.norm(theirs), 1e-12)
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return angle_deg(ours, theirs)
 
 
 def along_expert(policy, env: MetaWorldEnv, seed: int, every: int = 3) -> list[tuple[int, float, float]]:
     """(step, heading error in degrees, gripper command difference) of the policy's next action
     against the expert's, queried on the expert's own trajectory every `every` steps while the
     expert moves more than 3 mm in xy: where along the task the policy stops acting like it."""
-    from collections import deque
-
-    from sgdapp.app.rollout import observation_arrays
-
     obs = env.reset(seed)
     policy.reset()
     hist: deque = deque(maxlen=int(policy.cfg.n_obs_steps))
@@ -95,8 +91,7 @@ def along_expert(policy, env: MetaWorldEnv, seed: int, every: int = 3) -> list[t
         a = env.expert_action()
         if env.steps % every == 0 and np.linalg.norm(a.delta_xyz[:2]) > 3e-3:
             ours = np.asarray(policy.act(list(hist)), float)[0]
-            cos = ours[:2] @ a.delta_xyz[:2] / max(np.linalg.norm(ours[:2]) * np.linalg.norm(a.delta_xyz[:2]), 1e-12)
-            out.append((env.steps, float(np.degrees(np.arccos(np.clip(cos, -1, 1)))), abs(ours[3] - a.gripper)))
+            out.append((env.steps, angle_deg(ours[:2], a.delta_xyz[:2]), abs(ours[3] - a.gripper)))
         obs, _ = env.step(a)
     return out
 
@@ -118,8 +113,6 @@ def main() -> None:
 
     policy = Policy.from_checkpoint(args.ckpt, threads=1, seed=args.seed)
     env = MetaWorldEnv(args.task, MetaWorldConfig(region_scale=args.region_scale))
-    expert = ExpertPolicy(env)
-    wins = {"policy": 0, "expert": 0}
     if args.along_expert:
         rows: list[tuple[int, float, float]] = []
         try:
@@ -146,6 +139,8 @@ def main() -> None:
               f"median {np.median(errors):.0f} deg, over 30 deg in {np.mean(np.array(errors) > 30):.0%} of "
               f"{len(errors)} scenes ({', '.join(f'{e:.0f}' for e in errors)})")
         return
+    expert = ExpertPolicy(env)
+    wins = {"policy": 0, "expert": 0}
     try:
         for s in eval_seeds(args.seed, args.episodes):
             print(f"seed {s}")
