@@ -164,11 +164,16 @@ async def test_protective_stop_shows_recovery_steps_and_r_recovers(tmp_path):
     try:
         async with app.run_test(size=SIZE) as pilot:
             screen = app.screen
-            await wait_for(pilot, lambda: session.snapshot.mode == "mask", what="first frame")
+            # Wait for the screen, not only the session: the screen clears its labels when it first
+            # shows a new scene, which would wipe a mask set before that refresh.
+            await wait_for(pilot, lambda: session.snapshot.mode == "mask" and screen._mask_for is session.snapshot.obs,
+                           what="first frame shown")
             assert "robot" in session.snapshot.robot_status and "safety" in session.snapshot.robot_status
             screen.labels = np.ones((48, 64), np.int32)  # a mask as if clicked; the clicks are tested above
             await pilot.press("enter")
-            await wait_for(pilot, lambda: session.snapshot.mode == "running" and session.snapshot.step > 3)
+            await wait_for(pilot, lambda: session.snapshot.mode == "running" and session.snapshot.step > 3,
+                           what="running", state=lambda: (session.snapshot.mode, session.snapshot.step,
+                                                          session.snapshot.message))
             mock.trigger_protective_stop()
             await wait_for(pilot, lambda: session.snapshot.mode == "error", what="protective stop seen",
                            state=lambda: session.snapshot.message)
