@@ -60,6 +60,9 @@ PAPER_TASKS = ("dial-turn", "disassemble", "coffee-pull", "soccer", "sweep-into"
                "push", "shelf-place", "stick-pull", "pick-place-wall")
 REGION_TASKS = ("push", "coffee-pull", "pick-place")
 PAPER_MEANS = {"dp3": 48.7, "sgd": 97.6}
+PAPER_REGION = {"pick-place": {"sgd": {"1x": 96, "6x": 44}, "dp3": {"1x": 56, "6x": 0}}}
+"""The paper's object-region endpoints (success %, demos from the original region); the
+figures between them are not in the paper's text."""
 """Table 1 of the paper: mean success (%) over the 11 tasks with 10 demos. Per-task figures are
 not reproduced here (we do not have them verified). The paper's DP3 crops its cloud to the
 workspace, as our `dp3-crop` does."""
@@ -235,7 +238,8 @@ def markdown(table: dict) -> str:
              f"Paper (Table 1, 10 demos, mean over 11 tasks, 3000 epochs, 255M-parameter DP3 network): "
              f"DP3 {PAPER_MEANS['dp3']}%, the method {PAPER_MEANS['sgd']}%.", "",
              "Not the paper's setting: a 3.6M-parameter network instead of 255M, minutes of CPU training instead "
-             "of 3000 epochs, 256 points per cloud, one training seed. Labels are MetaWorld's segmentation render "
+             "of 3000 epochs, 256 points per cloud, training seed 0 unless the seeds column lists more. "
+             "Labels are MetaWorld's segmentation render "
              "(task bodies and the goal marker; robot and scene are background). sgd and dp3 keep sgdapp's "
              "default +-1 m crop: about the gripper for sgd (its category sampling gives the objects their share "
              "anyway), in the world frame for dp3, where the table top (25% of corner2's points), the retaining "
@@ -273,6 +277,10 @@ def markdown(table: dict) -> str:
         lines.append("")
         if exp == "main":
             lines += mean_lines(rows)
+        if exp == "region":
+            lines += [f"Paper ({task}, original region -> 6x): " + "; ".join(
+                f"{'the method' if p == 'sgd' else 'DP3'} {v['1x']}% -> {v['6x']}%" for p, v in by.items()) + "."
+                for task, by in PAPER_REGION.items()] + [""]
     return "\n".join(lines)
 
 
@@ -310,7 +318,6 @@ def mean_lines(rows: list[dict]) -> list[str]:
             lines.append(text + ".")
         lines.append("")
     return lines
-    return "\n".join(lines)
 
 
 def report() -> None:
@@ -321,7 +328,8 @@ def report() -> None:
     table = aggregate(results)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "metaworld.json").write_text(json.dumps(
-        {"machine": machine(), "paper_means_11_tasks": PAPER_MEANS, "tables": table}, indent=2))
+        {"machine": machine(), "paper_means_11_tasks": PAPER_MEANS, "paper_region": PAPER_REGION,
+         "tables": table}, indent=2))
     (RESULTS / "metaworld.md").write_text(markdown(table))
     print(markdown(table))
 

@@ -413,6 +413,9 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     md = bench.markdown({"main": [expert, row]})
     assert "| push | expert | k=1 | 95.0 | 19/20 | 10-50 | [0] | scripted, no training | - | - |" in md
     assert "- expert (MetaWorld's scripted policy, the demonstrator, on the same scenes): mean 95.0% over 1" in md
+    region = bench.markdown({"region": [{**row, "setting": "k=6"}]})
+    assert "Paper (pick-place, original region -> 6x): the method 96% -> 44%; DP3 56% -> 0%." in region
+    assert "original region -> 6x" not in md  # the region line goes under the region table only
 
 
 def test_the_report_keeps_budgets_apart_and_pairs_the_means(bench):
