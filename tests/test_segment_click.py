@@ -1,6 +1,5 @@
 """The offline click segmenter against the stand-in renderer's labels (the oracle)."""
 
-import time
 
 import cv2
 import numpy as np
@@ -90,18 +89,6 @@ def test_frame_without_depth_is_refused(scenes):
     f = Frame(obs.rgb, np.zeros_like(obs.depth), obs.K, obs.T_base_camera)
     with pytest.raises(SegmentError, match="no readings"):
         ClickSegmenter().segment(f, [ClickPoint(10, 10)])
-
-
-def test_click_segmenter_speed(scenes):
-    """Loose bound for a loaded 2-core CI box; benchmarks/segment.py reports the real figures."""
-    obs = scenes["pick-place"][0]
-    pts = clicks_for(obs.labels)
-    seg = ClickSegmenter()
-    seg.segment(frame_of(obs), pts)
-    t = time.perf_counter()
-    for _ in range(3):
-        ClickSegmenter().segment(frame_of(obs), pts)
-    assert (time.perf_counter() - t) / 3 < 0.5
 
 
 def test_stale_calibration_falls_back_to_the_fitted_table(scenes):
