@@ -352,6 +352,40 @@ def test_the_table_with_a_hole_keeps_the_goal_marker_below_its_top():
         env.close()
 
 
+def test_the_failure_diagnostics_measure_the_policy_against_the_expert(push, monkeypatch):
+    """scripts/metaworld_failures.py against policies whose answer is known: one that echoes the
+    expert's next action (0 degrees off), one that reverses its motion (180 degrees off)."""
+    import importlib.util
+
+    from sgdapp.app.metaworld_run import ExpertPolicy, rollout
+    from sgdapp.app.seeds import eval_seeds
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "metaworld_failures.py"
+    spec = importlib.util.spec_from_file_location("mw_failures", path)
+    failures = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "mw_failures", failures)  # its dataclass looks itself up there
+    spec.loader.exec_module(failures)
+
+    class Reversed(ExpertPolicy):
+        def act(self, history):
+            a = super().act(history)
+            a[:, :3] *= -1.0
+            return a
+
+    seed = eval_seeds(0, 1)[0]
+    echo, reverse = ExpertPolicy(push), Reversed(push)
+    assert failures.heading_error_deg(echo, push, seed, 3) < 15
+    assert failures.heading_error_deg(reverse, push, seed, 3) > 165
+    rows = failures.along_expert(echo, push, seed, every=5)
+    assert len(rows) > 3 and max(r[1] for r in rows) < 0.1 and max(r[2] for r in rows) < 1e-9
+    assert min(r[1] for r in failures.along_expert(reverse, push, seed, every=5)) > 179
+    trace = failures.Trace()
+    episode = rollout(push, echo, seed, on_step=trace)
+    assert episode.success and trace.near_step is not None and trace.min_obj_to_target < 0.07
+    assert np.linalg.norm(trace.obj_end[:2] - trace.goal[:2]) < 0.07
+    assert failures.describe("expert", episode, trace).split()[1] == "ok"
+
+
 @pytest.fixture
 def bench(monkeypatch):
     """benchmarks/metaworld.py under another name (its own would shadow the metaworld package)."""
