@@ -7,6 +7,7 @@ Layout of a checkpoint directory:
   normalizer.safetensors min/max of h and actions
   optimizer.safetensors  AdamW moments, torch RNG, epoch order   (for --resume)
   trainer.json           step, train settings, optimizer param groups (for --resume)
+  provenance.json        what it was trained on: task(s), dataset, episodes (optional; absent in old ones)
   manifest.json          written last: file names and sizes; its absence = partial checkpoint
 """
 
@@ -28,6 +29,7 @@ from sgdapp.policy.errors import CheckpointError
 from sgdapp.policy.normalizer import Normalizer
 
 MANIFEST = "manifest.json"
+PROVENANCE = "provenance.json"
 REQUIRED = ("config.json", "model.safetensors", "ema.safetensors", "normalizer.safetensors")
 
 
@@ -49,6 +51,7 @@ def save_checkpoint(
     normalizer: Normalizer,
     trainer: dict[str, Any] | None = None,
     trainer_tensors: Mapping[str, torch.Tensor] | None = None,
+    provenance: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint; the manifest goes last, so a crash leaves a detectably partial one."""
     d = Path(directory)
@@ -67,6 +70,8 @@ def save_checkpoint(
     if trainer is not None:
         files["trainer.json"] = lambda p: p.write_text(json.dumps(trainer, indent=2))
         files["optimizer.safetensors"] = lambda p: save_file(_tensors(trainer_tensors or {}), str(p))
+    if provenance is not None:
+        files[PROVENANCE] = lambda p: p.write_text(json.dumps(dict(provenance), indent=2))
     for name, write in files.items():
         _atomic_write(d / name, write)
     sizes = {name: (d / name).stat().st_size for name in files}
@@ -93,6 +98,22 @@ def check_checkpoint(directory: str | Path, need_trainer: bool = False) -> Path:
         if name in sizes and p.stat().st_size != sizes[name]:
             raise CheckpointError(f"checkpoint {d}: {name} has the wrong size (partial or overwritten)")
     return d
+
+
+def load_provenance(directory: str | Path) -> dict[str, Any]:
+    """What the checkpoint was trained on (`tasks`, `dataset`, `episodes`, `frames`); {} for a
+    checkpoint written before provenance was recorded."""
+    d = check_checkpoint(directory)
+    p = d / PROVENANCE
+    if not p.is_file():
+        return {}
+    try:
+        data = json.loads(p.read_text())
+    except ValueError as exc:
+        raise CheckpointError(f"{p} is unreadable: {exc}") from exc
+    if not isinstance(data, dict) or not all(isinstance(t, str) for t in data.get("tasks", [])):
+        raise CheckpointError(f"{p} is not a provenance record (expected an object with a list of task names)")
+    return data
 
 
 def load_config(directory: str | Path) -> PolicyConfig:

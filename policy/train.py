@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from sgdapp.policy import checkpoint as ckpt
@@ -122,9 +123,11 @@ class Trainer:
         samples: Samples,
         out_dir: str | Path,
         normalizer: Normalizer | None = None,
+        provenance: dict[str, Any] | None = None,
     ):
         self.cfg, self.train = cfg.validate(), train.validate()
         self.out_dir = Path(out_dir)
+        self.provenance = provenance
         self.device = resolve_device(train.device)
         if train.threads:
             torch.set_num_threads(train.threads)
@@ -226,7 +229,7 @@ class Trainer:
         }
         return ckpt.save_checkpoint(
             self.out_dir, self.cfg, self.model.state_dict(), self.ema.state_dict(), self.normalizer,
-            trainer, tensors,
+            trainer, tensors, provenance=self.provenance,
         )
 
     def resume(self, directory: str | Path | None = None) -> None:

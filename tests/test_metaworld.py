@@ -234,6 +234,17 @@ def test_demos_train_and_evaluate_on_disjoint_seeds(demos, checkpoint):
         evaluate(checkpoint, "push", episodes=1, config=MetaWorldConfig(max_steps=2), demo_seeds=rep.seeds)
 
 
+def test_a_checkpoint_of_another_task_is_refused(checkpoint, capsys):
+    """Its demos were MetaWorld push: pick-place, or the stand-in's push, is a mistake to say."""
+    from sgdapp.app.cli import main
+
+    assert json.loads((checkpoint / "provenance.json").read_text())["tasks"] == ["metaworld/push"]
+    assert main(["metaworld", "eval", "--ckpt", str(checkpoint), "--task", "pick-place", "--episodes", "1"]) == 2
+    assert "trained on metaworld/push demos, not metaworld/pick-place" in capsys.readouterr().err
+    assert main(["eval", "--ckpt", str(checkpoint), "--task", "push", "--episodes", "1"]) == 2
+    assert "trained on metaworld/push demos, not push" in capsys.readouterr().err
+
+
 def test_the_expert_evaluates_on_the_same_scenes_through_the_cli(tmp_path, capsys):
     """`--expert` rolls MetaWorld's scripted policy through our rollout and action conversion: it
     solves push (its demos always do), on the evaluation seeds a checkpoint gets."""

@@ -339,3 +339,37 @@ def test_crop_is_saved_keys_the_cache_and_crops_at_inference(dataset, tmp_path, 
     logs.clear()
     prepare_frames(dataset, entries, same, 0, log=logs.append)
     assert any("cached" in line for line in logs)
+
+
+def test_the_checkpoint_knows_its_task_and_other_tasks_are_refused(dataset, tmp_path, capsys):
+    """A policy trained on push demos, run on pick-place by mistake, is a clear error (with
+    --any-task the way to mean it); deploy without --task takes the checkpoint's own."""
+    from sgdapp.app.errors import CliError
+    from sgdapp.app.provenance import check_task
+    from sgdapp.recorder.dataset import Dataset
+
+    ckpt = tmp_path / "ckpt"
+    assert main(["train", str(dataset), "--out", str(ckpt), "--steps", "2", "--batch", "8", "--points", "64",
+                 "--device", "cpu", "--threads", "1"]) == 0
+    record = json.loads((ckpt / "provenance.json").read_text())
+    entries = Dataset.open(dataset).episodes()
+    assert record["tasks"] == ["push"] and record["episodes"] == [e.id for e in entries]
+    assert record["frames"] == sum(e.frames for e in entries) and record["dataset"] == str(dataset.resolve())
+    capsys.readouterr()
+    assert main(["eval", "--ckpt", str(ckpt), "--task", "pick-place", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "trained on push demos, not pick-place" in err and "--any-task" in err
+    assert main(["deploy", "--ckpt", str(ckpt), "--task", "pick-place", "--headless", "--mask", "oracle"]) == 2
+    assert "trained on push demos" in capsys.readouterr().err
+    check_task(ckpt, "pick-place", any_task=True)  # meant: allowed
+    check_task(ckpt, "push")
+    log = tmp_path / "log"
+    assert main(["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", "2",
+                 "--width", "64", "--height", "48", "--log", str(log)]) in (0, 1)  # 2 steps: no success
+    assert [e.task for e in Dataset.open(log).entries] == ["push"]
+    # a damaged record is an error; a checkpoint from before provenance was kept is not checked
+    (ckpt / "provenance.json").write_text("[1, 2]")
+    with pytest.raises(CliError, match="not a provenance record"):
+        check_task(ckpt, "push")
+    (ckpt / "provenance.json").unlink()
+    check_task(ckpt, "pick-place")

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from sgdapp.app.errors import CliError
+from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_tasks
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Mask the first frame, then run the closed loop: tracked labels, SGP, policy, "
                                    "action chunk, motion streamer, robot. Space stops the arm.")
     p.add_argument("--ckpt", required=True, type=Path, help="checkpoint folder written by sgdapp train")
-    p.add_argument("--task", default="pick-place", help="stand-in task (scene and success check)")
+    p.add_argument("--task", default=None,
+                   help="the task (the stand-in's scene and success check; the log's label on a real cell); "
+                        "default: the checkpoint's own, else pick-place")
+    p.add_argument("--any-task", action="store_true", help=ANY_TASK_HELP)
     from sgdapp.app.hardware import add_hardware_args
 
     add_hardware_args(p)
@@ -58,6 +62,11 @@ def _check(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     _check(args)
+    if args.task is None:
+        tasks = trained_tasks(args.ckpt)
+        args.task = tasks[0] if len(tasks) == 1 else "pick-place"
+    else:
+        check_task(args.ckpt, args.task, args.any_task)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sgdapp.app.hardware import RigSpec, build_rig_or_exit
     from sgdapp.app.rollout import load_policy

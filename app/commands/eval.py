@@ -8,6 +8,7 @@ from pathlib import Path
 
 from sgdapp.app.arg_types import camera_offset, region_scale
 from sgdapp.app.errors import CliError
+from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "deployment path (chunk, TCP targets, workspace clamp, Ruckig, servo).")
     p.add_argument("--ckpt", required=True, type=Path, help="checkpoint folder written by sgdapp train")
     p.add_argument("--task", required=True)
+    p.add_argument("--any-task", action="store_true", help=ANY_TASK_HELP)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--region-scale", type=region_scale, default=1.0, help="object start region area scale k")
     p.add_argument("--camera-offset", type=camera_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
@@ -53,6 +55,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError("--uncalibrated needs a --camera-offset: without one the calibration is right")
     if not args.ckpt.is_dir():
         raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+    check_task(args.ckpt, args.task, args.any_task)
     try:
         policy = load_policy(str(args.ckpt), device=args.device)
     except PolicyError as exc:

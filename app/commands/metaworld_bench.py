@@ -15,6 +15,7 @@ from pathlib import Path
 
 from sgdapp.app.arg_types import camera_offset, region_scale
 from sgdapp.app.errors import CliError
+from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
 INSTALL_HINT = "MetaWorld is not installed here: run `bash scripts/setup_metaworld.sh` and use .venv-mw/bin/sgdapp"
 
@@ -35,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     who.add_argument("--expert", action="store_true",
                      help="MetaWorld's scripted policy instead: the demonstrator's own success on these scenes")
     e.add_argument("--task", required=True)
+    e.add_argument("--any-task", action="store_true", help=ANY_TASK_HELP)
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--seed", type=int, default=0, help="evaluation seed (selects a disjoint set of scenes)")
     e.add_argument("--region-scale", type=region_scale, default=1.0, help="object start region area scale k")
@@ -81,8 +83,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     _check_task(args.task, mw)
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
-    if args.ckpt is not None and not args.ckpt.is_dir():
-        raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+    if args.ckpt is not None:
+        if not args.ckpt.is_dir():
+            raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+        check_task(args.ckpt, f"metaworld/{args.task}", args.any_task)  # the recorder's name for its demos
     demo_seeds = None
     if args.demos is not None:
         from sgdapp.recorder.dataset import Dataset

@@ -108,6 +108,7 @@ def choose_threads(requested: int | None) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sgdapp.app.provenance import training_provenance
     from sgdapp.app.training import crop_text, prepare_frames, usable_entries
     from sgdapp.policy.config import ConfigError
     from sgdapp.policy.data import make_samples
@@ -155,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
     if args.lr:
         train.lr = args.lr
     try:
-        trainer = Trainer(cfg, train, frames, samples, args.out)
+        trainer = Trainer(cfg, train, frames, samples, args.out, provenance=training_provenance(args.dataset, entries))
         if args.resume:
             trainer.resume()
             print(f"resuming at step {trainer.step}")
