@@ -60,12 +60,12 @@ PAPER_TASKS = ("dial-turn", "disassemble", "coffee-pull", "soccer", "sweep-into"
                "push", "shelf-place", "stick-pull", "pick-place-wall")
 REGION_TASKS = ("push", "coffee-pull", "pick-place")
 PAPER_MEANS = {"dp3": 48.7, "sgd": 97.6}
-PAPER_REGION = {"pick-place": {"sgd": {"1x": 96, "6x": 44}, "dp3": {"1x": 56, "6x": 0}}}
-"""The paper's object-region endpoints (success %, demos from the original region); the
-figures between them are not in the paper's text."""
 """Table 1 of the paper: mean success (%) over the 11 tasks with 10 demos. Per-task figures are
 not reproduced here (we do not have them verified). The paper's DP3 crops its cloud to the
 workspace, as our `dp3-crop` does."""
+PAPER_REGION = {"pick-place": {"sgd": {"1x": 96, "6x": 44}, "dp3": {"1x": 56, "6x": 0}}}
+"""The paper's object-region endpoints (success %, demos from the original region); the
+figures between them are not in the paper's text."""
 VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True, crop_of=workspace_crop),
     "dp3-crop-px1": Variant(
