@@ -32,7 +32,13 @@ from sgdapp.drivers.interfaces import (
     RobotState,
     UnreachableTargetError,
 )
-from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, actions_to_targets, tool_yaw
+from sgdapp.drivers.motion import (
+    MotionStreamer,
+    StreamerConfig,
+    WorkspaceBox,
+    actions_to_targets,
+    stream_joint_move,
+)
 from sgdapp.sim.workspace import sim_streamer_config
 
 ROBOTS = ("sim", "ur5e")
@@ -48,6 +54,9 @@ def add_hardware_args(p: argparse.ArgumentParser, task_required: bool = False) -
 def add_rig_args(p: argparse.ArgumentParser) -> None:
     """Everything but --robot (which `record` declares itself, with its own help)."""
     p.add_argument("--host", default="127.0.0.1", help="UR controller address (with --robot ur5e)")
+    p.add_argument("--port-offset", type=int, default=0,
+                   help="added to every controller port (RTDE 30004, dashboard 29999, script 30002, gripper "
+                        "63352): for a mock started with `sgdapp mock-ur --port-offset N` (default 0)")
     p.add_argument("--camera", default=None, choices=CAMERAS,
                    help="camera (default: sim with --robot sim, realsense with --robot ur5e)")
     p.add_argument("--serial", default=None, help="RealSense serial number (default: the first camera found)")
@@ -104,6 +113,13 @@ class RigSpec:
     def from_args(args: argparse.Namespace, **overrides: Any) -> RigSpec:
         keys = ("robot", "camera", "host", "task", "width", "height", "serial", "calibration", "cell", "region_scale")
         kw = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+        offset = getattr(args, "port_offset", 0) or 0
+        if not 0 <= offset <= 65535 - 63352:
+            raise CliError("--port-offset must keep every port below 65536")
+        if offset:
+            from sgdapp.drivers.mock_ur import MockPorts
+
+            kw["ports"] = MockPorts().offset(offset)
         kw.update(overrides)
         return RigSpec(**kw)
 
@@ -343,16 +359,18 @@ class RigSource:
             hold()
         self.streamer.reset(self.rig.robot.state().tcp)
 
-    def go_home(self, max_s: float = 10.0) -> None:
-        home = home_pose(self.rig)
-        self.streamer.reset(self.rig.robot.state().tcp)
-        self.streamer.set_target(home[:3, 3], tool_yaw(home))
+    def go_home(self, max_s: float = 30.0) -> None:
+        """Drive the arm to the cell's home joints from wherever it is, in joint space (as a UR's
+        moveJ): a real arm starts where it was left, possibly outside the workspace box or with
+        another tool orientation, where a Cartesian stream could not start. The halt key works
+        throughout; the Cartesian stream restarts from wherever the arm ends up."""
         self.set_gripper(0.0)
-        for _ in range(int(max_s / self.rig.robot.period)):
-            if not self._cycle():
-                return
-            if self.streamer.finished:
-                break
+        try:
+            stream_joint_move(self.rig.robot, np.asarray(self.rig.cell_config.home_q), timeout=max_s,
+                              should_stop=self.halted.is_set)
+        finally:
+            self._halt_seen = self.halted.is_set()
+            self.streamer.reset(self.rig.robot.state().tcp)
 
     def _cycle(self) -> bool:
         """One control cycle; False once halted (the arm has been told to stop)."""

@@ -11,7 +11,7 @@ reason kept.
 
 from __future__ import annotations
 
-import threading
+import contextlib
 import time
 from collections import deque
 from collections.abc import Callable
@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 from sgdapp.drivers.interfaces import Action, Camera, Observation, Robot, RobotError
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, stream_chunk
+from sgdapp.drivers.servo_loop import ServoLoop
 from sgdapp.sim.workspace import sim_streamer_config
 
 
@@ -98,10 +99,11 @@ class RolloutConfig:
     control_hz: float = 10.0
     gripper_threshold: float | None = 0.5  # demos are binary open/closed; None passes values through
     extra_steps: int = 0  # steps to keep going after success
-    # A real controller halts the arm when no target arrives for its watchdog time (100 ms), and CPU
-    # inference takes longer: keep streaming the current trajectory from a thread while the policy
-    # thinks. Off for the stand-in, whose time only advances when it is stepped (deterministic).
-    stream_during_inference: bool = False
+    # A real controller halts the arm when no target arrives for its watchdog time (100 ms), and a
+    # step's other work (camera, tracker, log, inference) takes longer on a small CPU: stream from a
+    # thread of its own for the whole episode (drivers.servo_loop). Off for the stand-in, whose time
+    # only advances when it is stepped (deterministic).
+    servo_thread: bool = False
     streamer: StreamerConfig = field(default_factory=sim_streamer_config)  # the stand-in's; a real cell passes its own
 
 
@@ -119,40 +121,8 @@ class RolloutResult:
     steps_to_success: int | None
     error: str | None = None
     policy_ms: list[float] = field(default_factory=list)
-
-
-class KeepStreaming:
-    """While the block runs, a thread keeps servoing the streamer's trajectory every cycle.
-
-    The arm carries on towards (and then holds) the last target instead of being starved; the
-    main thread must not touch the robot inside the block. A fault in the thread stops the arm
-    and is raised when the block ends.
-    """
-
-    def __init__(self, robot: Robot, streamer: MotionStreamer) -> None:
-        self.robot, self.streamer = robot, streamer
-        self._stop = threading.Event()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="keep-streaming", daemon=True)
-
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                self.robot.servo_tcp(self.streamer.step())
-                self.robot.sync()
-        except BaseException as exc:  # surfaced in __exit__
-            self._error = exc
-            self.robot.stop()
-
-    def __enter__(self) -> KeepStreaming:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-        if self._error is not None:
-            raise RobotError(f"streaming during inference failed: {self._error}") from self._error
+    fault: Exception | None = field(default=None, repr=False, compare=False)
+    """The exception that ended the episode (typed; `error` is its one-line text)."""
 
 
 def observe(robot: Robot, camera: Camera) -> Observation:
@@ -187,42 +157,43 @@ def run_episode(robot: Robot, camera: Camera, policy: ChunkPolicy, labeler: Labe
     result = RolloutResult(success=False, steps=0, steps_to_success=None)
     success_at: int | None = None
     try:
-        for step in range(config.max_steps):
-            if should_stop is not None and should_stop():
-                result.error = "stopped by the operator"
-                break
-            obs = observe(robot, camera)
-            labels = labeler.first(obs) if step == 0 else labeler.next(obs)
-            obs = _with_labels(obs, labels)
-            history.append(obs)
-            while len(history) < history.maxlen:  # pad at the start of an episode
-                history.appendleft(history[0])
-            if not pending:
-                t0 = time.perf_counter()
-                if config.stream_during_inference and not dry_run:
-                    with KeepStreaming(robot, streamer):
-                        chunk = policy.act(list(history))
-                else:
+        with contextlib.ExitStack() as stack:
+            loop = stack.enter_context(ServoLoop(robot, streamer)) if config.servo_thread and not dry_run else None
+            for step in range(config.max_steps):
+                if should_stop is not None and should_stop():
+                    result.error = "stopped by the operator"
+                    break
+                obs = observe(robot, camera)
+                labels = labeler.first(obs) if step == 0 else labeler.next(obs)
+                obs = _with_labels(obs, labels)
+                history.append(obs)
+                while len(history) < history.maxlen:  # pad at the start of an episode
+                    history.appendleft(history[0])
+                if not pending:
+                    t0 = time.perf_counter()
                     chunk = policy.act(list(history))
-                result.policy_ms.append(1e3 * (time.perf_counter() - t0))
-                if not chunk:
-                    raise RobotError("the policy returned an empty chunk")
-                pending.extend(chunk)
-            action = pending.popleft()
-            if config.gripper_threshold is not None:
-                action = Action(action.delta_xyz, 1.0 if action.gripper >= config.gripper_threshold else 0.0,
-                                action.delta_yaw, action.source)
-            if on_step is not None:
-                on_step(StepRecord(step, obs, action))
-            if not dry_run:
-                stream_chunk(robot, streamer, [action], step_duration=step_s)
-            result.steps = step + 1
-            if success is not None and success_at is None and success():
-                success_at = step + 1
-            if success_at is not None and result.steps >= success_at + config.extra_steps:
-                break
+                    result.policy_ms.append(1e3 * (time.perf_counter() - t0))
+                    if not chunk:
+                        raise RobotError("the policy returned an empty chunk")
+                    pending.extend(chunk)
+                action = pending.popleft()
+                if config.gripper_threshold is not None:
+                    action = Action(action.delta_xyz, 1.0 if action.gripper >= config.gripper_threshold else 0.0,
+                                    action.delta_yaw, action.source)
+                if on_step is not None:
+                    on_step(StepRecord(step, obs, action))
+                if loop is not None:
+                    loop.execute(action, step_s)
+                elif not dry_run:
+                    stream_chunk(robot, streamer, [action], step_duration=step_s)
+                result.steps = step + 1
+                if success is not None and success_at is None and success():
+                    success_at = step + 1
+                if success_at is not None and result.steps >= success_at + config.extra_steps:
+                    break
     except Exception as exc:  # every fault ends the episode with the arm stopped, the reason kept
         result.error = f"{type(exc).__name__}: {exc}"
+        result.fault = exc
         robot.stop()
     except BaseException:  # Ctrl-C and friends: stop the arm, then let it propagate
         robot.stop()

@@ -11,7 +11,7 @@ box is pulled inwards until Ruckig's own trajectory extrema fit.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -257,6 +257,15 @@ def actions_to_targets(start: np.ndarray, actions: Sequence[Action], config: Str
     return out
 
 
+def step_goal(state: RobotState, action: Action, streamer: MotionStreamer) -> np.ndarray:
+    """The (x, y, z, yaw) target of one step: the action's delta applied to the measured TCP.
+
+    This is how the demos' actions were made (target = measured pose + delta), and the one rule
+    every path that executes an action follows (the stand-in, the real arm's servo thread).
+    """
+    return actions_to_targets(state.tcp[:3, 3], [action], streamer.config, streamer.target[3])[0]
+
+
 def stream_chunk(robot: Robot, streamer: MotionStreamer, actions: Sequence[Action],
                  step_duration: float = 0.1, relative_to: str = "measured") -> RobotState:
     """Execute a policy chunk: one target per action, `step_duration` seconds each.
@@ -275,13 +284,58 @@ def stream_chunk(robot: Robot, streamer: MotionStreamer, actions: Sequence[Actio
     state = robot.state()
     planned = actions_to_targets(streamer.target[:3], actions, streamer.config, streamer.target[3])
     for i, action in enumerate(actions):
-        if relative_to == "measured":
-            goal = actions_to_targets(state.tcp[:3, 3], [action], streamer.config, streamer.target[3])[0]
-        else:
-            goal = planned[i]
+        goal = step_goal(state, action, streamer) if relative_to == "measured" else planned[i]
         streamer.set_target(goal[:3], goal[3])
         robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
         for _ in range(cycles):
             robot.servo_tcp(streamer.step())
             state = robot.sync()
     return state
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits of a joint-space move (rad/s, rad/s^2, rad/s^3): slow, as a first move
+    from an unknown pose should be (a UR's default moveJ speed is about 1 rad/s)."""
+
+    velocity: float = 0.5
+    acceleration: float = 1.0
+    jerk: float = 10.0
+
+
+def stream_joint_move(robot: Robot, q_goal: np.ndarray, limits: JointLimits = JointLimits(),
+                      timeout: float = 30.0, should_stop: Callable[[], bool] | None = None) -> RobotState:
+    """Move to `q_goal` in joint space from wherever the arm is: a jerk-limited Ruckig trajectory
+    over the six joints, one `servo_joints` per control cycle, starting from the measured joints.
+
+    This is the way home from a pose the Cartesian stream cannot start from (outside the
+    workspace box, or a tool orientation other than the cell's). `should_stop` is asked before
+    every cycle; once it answers True the arm is stopped and the move ends where it is. Raises
+    RobotError if the goal is not finite or the move does not finish within `timeout` seconds of
+    control time.
+    """
+    q_goal = np.asarray(q_goal, dtype=np.float64).reshape(-1)
+    if q_goal.shape != (6,) or not np.all(np.isfinite(q_goal)):
+        raise RobotError(f"joint goal is not a finite 6-vector: {q_goal!r}")
+    otg, inp, out = Ruckig(6, robot.period), InputParameter(6), OutputParameter(6)
+    state = robot.state()
+    inp.current_position = np.asarray(state.q, dtype=np.float64).tolist()
+    inp.current_velocity = [0.0] * 6
+    inp.current_acceleration = [0.0] * 6
+    inp.target_position = q_goal.tolist()
+    inp.max_velocity = [limits.velocity] * 6
+    inp.max_acceleration = [limits.acceleration] * 6
+    inp.max_jerk = [limits.jerk] * 6
+    for _ in range(max(1, int(timeout / robot.period))):
+        if should_stop is not None and should_stop():
+            robot.stop()
+            return robot.sync()
+        result = otg.update(inp, out)
+        if result not in (Result.Working, Result.Finished):
+            raise RobotError(f"Ruckig failed on the joint move: {result}")
+        robot.servo_joints(np.array(out.new_position))
+        state = robot.sync()
+        out.pass_to_input(inp)
+        if result == Result.Finished:
+            return state
+    raise RobotError(f"the joint move did not finish within {timeout:.0f} s")

@@ -294,9 +294,9 @@ class UR5eRobot:
 
     def _prepare_servo(self) -> ControllerState:
         st = self.rtde.latest()
-        self._check_safety(st)
-        if st.runtime_state != RUNTIME_PLAYING:
-            raise ControlProgramError("the control program is not running; call start_program()")
+        # A halt this client did not ask for (the watchdog, a limit, IK) is raised here even when no
+        # sync() saw it yet; re-arming silently would hide a halted, then jerked-back, arm.
+        self._check_program(st)
         if self._mode == Mode.STOP or self._program_state(st).halted:
             self._rearm()
             st = self.rtde.latest()

@@ -7,3 +7,39 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+import random
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.fixture
+def start_mock_ur():
+    """Start `sgdapp mock-ur` in its own process on a random port offset: `start(cwd, *args)` returns
+    its ports (a MockPorts); every process started is stopped at the end of the test."""
+    from sgdapp.drivers.mock_ur import MockPorts
+
+    procs: list[subprocess.Popen] = []
+
+    def start(cwd, *args: str, seconds: int = 400) -> MockPorts:
+        offset = random.randint(1000, 1990)
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        proc = subprocess.Popen([sys.executable, "-m", "sgdapp.app.cli", "mock-ur", "--port-offset", str(offset),
+                                 "--powered", "--seconds", str(seconds), *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
+        procs.append(proc)
+        line = proc.stdout.readline()
+        if "mock UR controller" not in line:
+            pytest.fail(f"mock-ur did not start: {line}{proc.stdout.read() if proc.poll() is not None else ''}")
+        return MockPorts().offset(offset)
+
+    yield start
+    for proc in procs:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()

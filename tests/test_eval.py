@@ -119,7 +119,7 @@ def test_workspace_clamp_keeps_a_wild_policy_inside_the_box():
 
 
 def test_streaming_continues_while_a_slow_policy_thinks():
-    """With stream_during_inference the arm is servoed every cycle during inference."""
+    """With the servo thread the arm is servoed every cycle while the policy thinks."""
     import time as _time
 
     env = SimEnv("push", SimConfig(width=96, height=72))
@@ -142,7 +142,7 @@ def test_streaming_continues_while_a_slow_policy_thinks():
 
     policy = SlowPolicy()
     run_episode(env.robot, env.camera, policy, OracleLabeler(),
-                RolloutConfig(max_steps=3, stream_during_inference=True), success=None)
+                RolloutConfig(max_steps=3, servo_thread=True), success=None)
     assert policy.during > 10  # the servo loop kept running through the 150 ms of thinking
     gaps = np.diff(synced)
     assert gaps.max() < 0.1  # never starved for a watchdog period

@@ -7,11 +7,7 @@ a tiny training budget so both fit in well under a minute each.
 
 from __future__ import annotations
 
-import os
-import random
 import shutil
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -185,26 +181,9 @@ def headless_deploy_and_wrong_model(ckpt, tmp_path) -> None:
 
 
 @pytest.fixture
-def mock_ur_process(tmp_path):
-    """`sgdapp mock-ur` in its own process on a random port offset; yields the ports."""
-    from sgdapp.drivers.mock_ur import MockPorts
-
-    offset = random.randint(1000, 1990)
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.Popen([sys.executable, "-m", "sgdapp.app.cli", "mock-ur", "--port-offset", str(offset),
-                             "--powered", "--seconds", "200"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=env, cwd=tmp_path)
-    try:
-        line = proc.stdout.readline()
-        if "mock UR controller" not in line:
-            pytest.fail(f"mock-ur did not start: {line}{proc.stdout.read() if proc.poll() is not None else ''}")
-        yield MockPorts().offset(offset)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+def mock_ur_process(tmp_path, start_mock_ur):
+    """`sgdapp mock-ur` in its own process (MuJoCo backend); yields the ports."""
+    return start_mock_ur(tmp_path)
 
 
 async def test_whole_session_against_mock_ur(tmp_path, mock_ur_process):

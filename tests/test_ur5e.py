@@ -150,6 +150,60 @@ def test_watchdog_reported_to_a_slow_client(mock: MockURController) -> None:
         assert robot.program_state() == ProgramState.SERVOING
 
 
+def test_watchdog_halt_is_raised_by_the_next_servo_not_silently_rearmed(mock: MockURController) -> None:
+    """A client that stalls and then servos again (no sync in between) must learn of the halt: the
+    old driver re-armed on the spot, so a halted arm jerked back into motion every 10 Hz step."""
+    with _robot(mock, use_gripper=False, program=ProgramConfig(watchdog=0.1)) as robot:
+        q = robot.state().q
+        robot.servo_joints(q)
+        robot.sync()
+        time.sleep(0.3)  # longer than the watchdog, and no sync() to notice it
+        with pytest.raises(ControlProgramError, match="watchdog"):
+            robot.servo_joints(q)
+        robot.servo_joints(q)  # the caller has been told: the next command re-arms
+        robot.sync()
+        robot.sync()
+        assert robot.program_state() == ProgramState.SERVOING
+
+
+def test_servo_loop_keeps_the_watchdog_fed_while_the_caller_is_busy(mock: MockURController) -> None:
+    """The deploy loop's camera, tracker and log take longer than the 100 ms watchdog between two
+    steps; with the servo thread the arm keeps streaming through them."""
+    from sgdapp.drivers.interfaces import Action
+    from sgdapp.drivers.servo_loop import ServoLoop
+
+    with _robot(mock, program=ProgramConfig(watchdog=0.1)) as robot:
+        streamer = MotionStreamer(StreamerConfig(), robot.state().tcp)
+        start = robot.state().tcp[:3, 3].copy()
+        with ServoLoop(robot, streamer) as loop:
+            during = []
+            for _ in range(5):
+                loop.execute(Action(np.array([0.01, 0.0, 0.0]), 0.0), 0.1)
+                n = loop.cycles
+                time.sleep(0.25)  # a slow step's other work: 2.5 watchdog periods without a target
+                during.append(loop.cycles - n)
+            assert min(during) > 10  # it kept streaming through every pause (125 cycles when unloaded)
+            assert robot.program_state() == ProgramState.SERVOING  # and the watchdog never halted it
+        moved = robot.state().tcp[:3, 3] - start
+        # Five 1 cm steps along x, each from the measured TCP (a starved mock runs fewer cycles, so less).
+        assert 0.02 < moved[0] < 0.055
+        assert np.abs(moved[1:]).max() < 0.005
+
+
+def test_servo_loop_raises_the_threads_fault_in_the_caller(mock: MockURController) -> None:
+    from sgdapp.drivers.interfaces import Action
+    from sgdapp.drivers.servo_loop import ServoLoop
+
+    with _robot(mock) as robot:
+        streamer = MotionStreamer(StreamerConfig(), robot.state().tcp)
+        with pytest.raises(ProtectiveStopError), ServoLoop(robot, streamer) as loop:
+            loop.execute(Action(np.zeros(3), 0.0), 0.05)
+            mock.trigger_protective_stop()
+            for _ in range(20):
+                loop.execute(Action(np.zeros(3), 0.0), 0.05)
+        assert mock.robot_state().qd.max() < 1.0  # the arm was stopped, not left servoing
+
+
 def test_protective_stop_surfaced_and_recovered(mock: MockURController) -> None:
     with _robot(mock, use_gripper=False) as robot:
         q0 = robot.state().q.copy()

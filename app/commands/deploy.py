@@ -106,9 +106,15 @@ def run(args: argparse.Namespace) -> int:
 
 def run_headless(session, points, episodes: int) -> int:
     """The deploy engine in this thread: prepare, mask, run, report; one line per episode."""
+    from sgdapp.drivers.interfaces import RobotError
+
     failures = 0
     for _ in range(episodes):
-        session._handle("prepare", None)
+        try:
+            session._handle("prepare", None)
+        except RobotError as exc:  # e.g. the way home refused: one line, the arm already stopped
+            session.rig.robot.stop()
+            raise CliError(f"cannot prepare the episode (going home): {type(exc).__name__}: {exc}") from None
         snap = session.snapshot
         if snap.mode == "error":
             raise CliError(snap.message)

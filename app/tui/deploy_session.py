@@ -271,9 +271,9 @@ class DeploySession:
 
         success = self.rig.env.success if (self.rig.kind == "sim" and self.rig.env is not None) else None
         streamer = self.source.streamer.config  # the same stream as recording on this rig
-        # A real controller's watchdog would halt the arm during CPU inference: keep streaming.
+        # A real controller's watchdog halts the arm when a step's work outlasts it: stream from a thread.
         config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer,
-                               stream_during_inference=self.rig.kind != "sim")
+                               servo_thread=self.rig.kind != "sim")
         result: RolloutResult | None = None
         policy = self.policy
         try:

@@ -1,0 +1,127 @@
+"""`ServoLoop`: the control-rate stream of a real arm, in a thread of its own for a whole episode.
+
+A UR controller halts the arm when no fresh servo target arrives within its watchdog time
+(100 ms). Between two 10 Hz policy steps the loop has other work (the camera frame, the mask
+tracker, the episode log, inference), and on a 2-core machine those add up to more than that.
+So on a real arm the stream must never wait for the loop: this thread steps the Ruckig
+streamer and servos every control cycle from the first target to the end of the episode, and
+the 10 Hz loop only sets targets and waits for cycles to pass.
+
+The stand-in does not use it: its time only advances when it is stepped, so it is stepped
+synchronously (`drivers.motion.stream_chunk`) and stays deterministic. Both paths turn an
+action into a target the same way (`drivers.motion.step_goal`).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+from sgdapp.drivers.interfaces import Action, Robot, RobotError, RobotState
+from sgdapp.drivers.motion import MotionStreamer, step_goal
+
+
+class ServoLoopError(RobotError):
+    """The servo thread did not keep up (no cycle within the wait's timeout); the arm was stopped."""
+
+
+class ServoLoop:
+    """Servo `streamer`'s trajectory to `robot` every cycle, from a thread, while the block runs.
+
+    Only this thread calls `servo_tcp` and `sync` inside the block; other threads may call
+    `execute`, `set_target`, `wait_cycles` and read `state`. A fault in the thread (a refused
+    target, a protective stop, a lost stream, a halt) stops the arm, ends the thread and is
+    raised, as the same exception object, by the next `execute`/`wait_cycles` and by `__exit__`.
+    """
+
+    def __init__(self, robot: Robot, streamer: MotionStreamer, cycle_timeout: float = 1.0) -> None:
+        self.robot, self.streamer = robot, streamer
+        self.cycle_timeout = cycle_timeout
+        self._lock = threading.Lock()  # guards the streamer
+        self._cond = threading.Condition()
+        self._cycles = 0
+        self._state: RobotState | None = None
+        self._error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
+
+    # -- the thread ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                with self._lock:
+                    target = self.streamer.step()
+                self.robot.servo_tcp(target)
+                state = self.robot.sync()
+                with self._cond:
+                    self._cycles += 1
+                    self._state = state
+                    self._cond.notify_all()
+        except BaseException as exc:  # raised in the caller's thread by wait_cycles / __exit__
+            try:
+                self.robot.stop()
+            finally:
+                with self._cond:
+                    self._error = exc
+                    self._cond.notify_all()
+
+    def __enter__(self) -> ServoLoop:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+        if exc[0] is None:
+            self._raise_fault()
+
+    def close(self) -> None:
+        """End the thread (the arm holds the last target; the caller stops or holds it next)."""
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=max(1.0, 2 * self.cycle_timeout))
+
+    # -- what the 10 Hz loop calls -----------------------------------------------------------------
+    @property
+    def cycles(self) -> int:
+        with self._cond:
+            return self._cycles
+
+    def state(self) -> RobotState:
+        """The state from the latest cycle (the robot's own before the first)."""
+        with self._cond:
+            s = self._state
+        return s if s is not None else self.robot.state()
+
+    def set_target(self, xyz: np.ndarray, yaw: float | None = None) -> None:
+        with self._lock:
+            self.streamer.set_target(xyz, yaw)
+
+    def wait_cycles(self, n: int) -> RobotState:
+        """Block until `n` more control cycles have run; raise the thread's fault if it failed."""
+        with self._cond:
+            goal = self._cycles + n
+            while self._cycles < goal and self._error is None:
+                if not self._thread.is_alive() and self._error is None:
+                    raise ServoLoopError("the servo thread is not running")
+                if not self._cond.wait(timeout=self.cycle_timeout) and self._error is None:
+                    self._stop.set()
+                    self.robot.stop()
+                    raise ServoLoopError(f"no control cycle within {self.cycle_timeout:.1f} s; arm stopped")
+        self._raise_fault()
+        return self.state()
+
+    def execute(self, action: Action, step_duration: float) -> RobotState:
+        """One 10 Hz step: the delta applied to the measured TCP becomes the stream's target, the
+        gripper command is sent, then `step_duration` of control cycles pass."""
+        state = self.state()
+        with self._lock:
+            goal = step_goal(state, action, self.streamer)
+            self.streamer.set_target(goal[:3], goal[3])
+        self.robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
+        return self.wait_cycles(max(1, round(step_duration / self.streamer.config.period)))
+
+    def _raise_fault(self) -> None:
+        with self._cond:
+            err = self._error
+        if err is not None:
+            raise err
