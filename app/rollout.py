@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -58,7 +58,8 @@ class PolicyAdapter:
                 for row in chunk]
 
 
-def load_policy(checkpoint: str, device: str = "auto", seed: int = 0, threads: int = 1) -> PolicyAdapter:
+def load_policy(checkpoint: str, device: str = "auto", seed: int = 0, threads: int = 1,
+                overrides: Sequence[str] = ()) -> PolicyAdapter:
     """Load a checkpoint for the control loop.
 
     Inference runs at batch 1, where torch's intra-op threads cost far more than they save on a
@@ -69,7 +70,7 @@ def load_policy(checkpoint: str, device: str = "auto", seed: int = 0, threads: i
 
     torch.set_num_threads(threads)
 
-    return PolicyAdapter(Policy.from_checkpoint(checkpoint, device=device, seed=seed))
+    return PolicyAdapter(Policy.from_checkpoint(checkpoint, device=device, seed=seed, overrides=overrides))
 
 
 class Labeler(Protocol):

@@ -54,6 +54,7 @@ def _train_case(size: str, batch: int, points: int, reps: int, threads: int, q) 
         labels=torch.randint(0, 3, (F, points), generator=rng).to(torch.uint8).numpy(),
         h=(torch.rand(F, 9, generator=rng) * 0.1).numpy(),
         rotation=torch.eye(3).expand(F, 3, 3).contiguous().numpy(),
+        origin=torch.zeros(F, 3).numpy(),
         action=(torch.rand(F, 4, generator=rng) * 0.04 - 0.02).numpy(),
         episode_start=torch.tensor([0, 100, 200, 300, 400]).numpy(),
     )

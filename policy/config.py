@@ -16,6 +16,7 @@ FORMAT_VERSION = 1
 """Bumped whenever a checkpoint written by this code could not be rebuilt by older code."""
 
 Frame = Literal["gripper", "gripper-yaw", "base"]
+HistoryFrame = Literal["own", "current"]
 Sampling = Literal["category", "uniform"]
 RobotLabel = Literal["background", "category", "drop"]
 
@@ -142,6 +143,13 @@ class PolicyConfig:
     4 matches what the paper's code really executed."""
     use_delta_yaw: bool = False
     """Append delta yaw as a fifth action column: [dx, dy, dz, gripper, dyaw]."""
+    history_frame: HistoryFrame = "own"
+    """Which reference frame the older observation steps are expressed in. `own`: each step in
+    its own gripper frame (the paper's code), so h's TCP is always 0 and the motion between the
+    steps is invisible; `current`: every step in the current step's frame, so the older h says
+    where the gripper was a step ago (its motion) while the whole observation stays relative to
+    the current gripper (translation-invariant, and the yaw augmentation about it still applies).
+    The same as `own` for the base frame."""
     h_dim: int = 9
     preset: str = "sgd"
     format_version: int = FORMAT_VERSION
@@ -158,6 +166,7 @@ class PolicyConfig:
         _check(self.n_obs_steps >= 1, "n_obs_steps >= 1")
         _check(1 <= self.n_action_steps <= self.horizon, "1 <= n_action_steps <= horizon")
         _check(self.h_dim == 9, "h is 9 numbers: TCP xyz and two fingertip xyz")
+        _check(self.history_frame in ("own", "current"), f"unknown history_frame {self.history_frame!r}")
         levels = len(self.model.down_dims) - 1
         _check(self.horizon % (2**levels) == 0, f"horizon {self.horizon} must divide by 2**{levels}")
         return self
@@ -223,3 +232,43 @@ def _build(cls: type, data: dict[str, Any]) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{cls.__name__} must be a JSON object")
     return cls(**_checked_fields(cls, data))
+
+
+def apply_overrides(target: Any, assignments: list[str], sections: tuple[str, ...] = ()) -> None:
+    """Set dataclass fields from `name=value` strings (`sgp.n_points=512`, `history_frame=current`).
+
+    Values are JSON (`0.5`, `[64, 128]`, `true`), else taken as plain strings; lists become tuples
+    where the field's default is a tuple. Unknown names and wrong types are a ConfigError, so a
+    typo never trains a different policy than the one asked for.
+    """
+    for text in assignments:
+        name, sep, raw = text.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--set expects NAME=VALUE, got {text!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        *path, leaf = name.split(".")
+        obj = target
+        for part in path:
+            if part not in sections or not hasattr(obj, part):
+                raise ConfigError(f"unknown config section {part!r} in {name!r}")
+            obj = getattr(obj, part)
+        fields = {f.name: f for f in dataclasses.fields(obj)}
+        if leaf not in fields or (not path and leaf in sections):
+            raise ConfigError(f"unknown config field {name!r}; known: {', '.join(sorted(fields))}")
+        current = getattr(obj, leaf)
+        if isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if current is not None and not _same_kind(current, value):
+            raise ConfigError(f"{name} must be a {type(current).__name__}, got {value!r}")
+        setattr(obj, leaf, value)
+
+
+def _same_kind(current: Any, value: Any) -> bool:
+    if isinstance(current, bool) or isinstance(value, bool):
+        return isinstance(current, bool) and isinstance(value, bool)
+    if isinstance(current, int | float):
+        return isinstance(value, int | float) and (isinstance(current, float) or isinstance(value, int))
+    return isinstance(value, type(current))

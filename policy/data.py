@@ -24,7 +24,7 @@ from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
 from sgdapp.policy.normalizer import MinMax, Normalizer
 from sgdapp.policy.sgp import observation_cloud
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: Frames.origin
 
 EPISODE_KEYS = ("depth", "K", "T_base_camera", "h", "action")
 """Required keys of one episode's arrays (the recorder's `load_arrays` contract); `labels`
@@ -39,6 +39,7 @@ class Frames:
     labels: np.ndarray  # (F, N) uint8 category
     h: np.ndarray  # (F, 9) float32, reference frame
     rotation: np.ndarray  # (F, 3, 3) float32, base-from-reference
+    origin: np.ndarray  # (F, 3) float32, the reference frame's origin in the base frame
     action: np.ndarray  # (F, D) float32, base frame: [dx, dy, dz, gripper, (dyaw)]
     episode_start: np.ndarray  # (E + 1,) int64 offsets into F
 
@@ -91,7 +92,7 @@ def build_frames(
     progress callback gets (episodes done, frames done).
     """
     rng = np.random.default_rng(seed)
-    pts, labs, hs, rots, acts, starts = [], [], [], [], [], [0]
+    pts, labs, hs, rots, origins, acts, starts = [], [], [], [], [], [], [0]
     for e, ep in enumerate(episodes):
         T = check_episode(ep, e)
         acts.append(_episode_actions(ep, cfg.use_delta_yaw))
@@ -111,14 +112,15 @@ def build_frames(
             labs.append(c.labels.astype(np.uint8))
             hs.append(c.h)
             rots.append(c.rotation)
+            origins.append(c.origin)
         starts.append(starts[-1] + T)
         if progress is not None:
             progress(e + 1, starts[-1])
     if len(starts) == 1:
         raise PolicyInputError("no episodes to train on")
     return Frames(
-        np.stack(pts), np.stack(labs), np.stack(hs), np.stack(rots), np.concatenate(acts),
-        np.asarray(starts, np.int64),
+        np.stack(pts), np.stack(labs), np.stack(hs), np.stack(rots), np.stack(origins).astype(np.float32),
+        np.concatenate(acts), np.asarray(starts, np.int64),
     )
 
 
@@ -149,13 +151,49 @@ def make_samples(frames: Frames, cfg: PolicyConfig) -> Samples:
     return Samples(np.asarray(obs, np.int64), np.stack(act).astype(np.float32))
 
 
-def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angles: int = 24) -> Normalizer:
+def in_current_frame(
+    points: torch.Tensor, h: torch.Tensor, rotation: torch.Tensor, origin: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Re-express every observation step in the reference frame of the last (current) one.
+
+    points (B, T, N, 3) and h (B, T, 9) are each in their own step's frame, given by rotation
+    (B, T, 3, 3, base-from-reference) and origin (B, T, 3). The current step is left as it is.
+    """
+    if points.shape[1] < 2:
+        return points, h
+    R_c, o_c = rotation[:, -1:], origin[:, -1:]
+    M = rotation[:, :-1].transpose(-1, -2) @ R_c  # (B, T-1, 3, 3): own reference -> current reference
+    t = ((origin[:, :-1] - o_c).unsqueeze(-2) @ R_c)  # (B, T-1, 1, 3)
+    old_p = points[:, :-1] @ M + t
+    b, steps = h.shape[0], h.shape[1] - 1
+    old_h = (h[:, :-1].reshape(b, steps, 3, 3) @ M + t).reshape(b, steps, 9)
+    return torch.cat([old_p, points[:, -1:]], 1), torch.cat([old_h, h[:, -1:]], 1)
+
+
+def observation_tensors(frames: Frames, obs_index: torch.Tensor | np.ndarray, history_frame: str,
+                        points: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """(points, h) of samples' observation steps, (S, T, N, 3) and (S, T, 9), in the configured
+    history frame. `points=False` skips the clouds (statistics of h only)."""
+    idx = torch.as_tensor(np.asarray(obs_index))
+    h = torch.from_numpy(frames.h)[idx]
+    pts = torch.from_numpy(frames.points)[idx] if points else None
+    if history_frame == "current":
+        rot, org = torch.from_numpy(frames.rotation)[idx], torch.from_numpy(frames.origin)[idx]
+        if pts is None:
+            _, h = in_current_frame(torch.zeros(*h.shape[:2], 0, 3), h, rot, org)
+        else:
+            pts, h = in_current_frame(pts, h, rot, org)
+    return pts, h
+
+
+def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angles: int = 24,
+                   history_frame: str = "own") -> Normalizer:
     """Min-max statistics of h and actions over the data *as augmented*.
 
     A yaw mixes x and y, so statistics of the raw data would squeeze a push along x into a
     tiny y range; sweeping the yaw range makes [-1, 1] cover what training really sees.
     """
-    h = torch.from_numpy(frames.h[samples.obs_index])  # (S, T, 9)
+    _, h = observation_tensors(frames, samples.obs_index, history_frame, points=False)  # (S, T, 9)
     a = torch.from_numpy(samples.action)
     if aug.yaw:
         lo, hi = aug.yaw_range

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from sgdapp.policy import checkpoint as ckpt
-from sgdapp.policy.config import PolicyConfig
+from sgdapp.policy.config import ConfigError, PolicyConfig, apply_overrides
+from sgdapp.policy.data import in_current_frame
 from sgdapp.policy.diffusion import Sampler, SGDModel
 from sgdapp.policy.errors import PolicyError, PolicyInputError
 from sgdapp.policy.normalizer import Normalizer
@@ -23,6 +24,10 @@ from sgdapp.policy.train import resolve_device
 
 Observation = Mapping[str, np.ndarray]
 """One step: depth (H,W) metres, labels (H,W) int or None, K (3,3), T_base_camera (4,4), h (9,)."""
+
+
+INFERENCE_FIELDS = ("n_action_steps", "diffusion.inference_steps")
+"""Config fields that only change how a trained network is used, not what it learned."""
 
 
 class Policy:
@@ -47,7 +52,8 @@ class Policy:
 
     @classmethod
     def from_checkpoint(
-        cls, directory: str | Path, device: str = "auto", ema: bool = True, seed: int = 0, threads: int | None = 1
+        cls, directory: str | Path, device: str = "auto", ema: bool = True, seed: int = 0, threads: int | None = 1,
+        overrides: Sequence[str] = (),
     ) -> Policy:
         """Load a checkpoint folder (EMA weights by default). Raises CheckpointError.
 
@@ -56,6 +62,12 @@ class Policy:
         None leaves it alone.
         """
         cfg = ckpt.load_config(directory)
+        if overrides:
+            bad = [o for o in overrides if o.partition("=")[0] not in INFERENCE_FIELDS]
+            if bad:
+                raise ConfigError(f"only {', '.join(INFERENCE_FIELDS)} can change after training, not {bad}")
+            apply_overrides(cfg, list(overrides), sections=("diffusion",))
+            cfg.validate()
         dev = resolve_device(device)
         if dev.type == "cpu" and threads:
             torch.set_num_threads(threads)
@@ -95,9 +107,15 @@ class Policy:
         """The whole predicted horizon (H, action_dim), base frame: [dx, dy, dz, gripper, (dyaw)]."""
         clouds = self.clouds(history)
         dev = self.device
-        pts = torch.from_numpy(np.stack([c.points for c in clouds]))[None].to(dev)
+        pts = torch.from_numpy(np.stack([c.points for c in clouds]))[None]
         lab = torch.from_numpy(np.stack([c.labels for c in clouds]))[None].to(dev)
-        h = self.normalizer.h.normalize(torch.from_numpy(np.stack([c.h for c in clouds]))[None].to(dev))
+        h = torch.from_numpy(np.stack([c.h for c in clouds]))[None]
+        if self.cfg.history_frame == "current":
+            rot = torch.from_numpy(np.stack([c.rotation for c in clouds]).astype(np.float32))[None]
+            org = torch.from_numpy(np.stack([c.origin for c in clouds]).astype(np.float32))[None]
+            pts, h = in_current_frame(pts, h, rot, org)
+        pts = pts.to(dev)
+        h = self.normalizer.h.normalize(h.to(dev))
         cond = self.model.condition(pts, lab, h)
         act = self.normalizer.action.unnormalize(self.model.sample(cond, self.gen, self.sampler))[0].cpu().numpy()
         act = act.astype(np.float64)

@@ -20,7 +20,7 @@ import torch
 from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.augment import augment
 from sgdapp.policy.config import PolicyConfig
-from sgdapp.policy.data import Frames, Samples, fit_normalizer
+from sgdapp.policy.data import Frames, Samples, fit_normalizer, in_current_frame
 from sgdapp.policy.diffusion import SGDModel
 from sgdapp.policy.errors import CheckpointError, PolicyError
 from sgdapp.policy.normalizer import Normalizer
@@ -135,7 +135,7 @@ class Trainer:
             raise PolicyError("no training samples")
         if int(frames.labels.max(initial=0)) >= cfg.sgp.n_categories:
             raise PolicyError("frame labels exceed the config's categories: rebuild the point-cloud cache")
-        self.normalizer = normalizer or fit_normalizer(frames, samples, cfg.augment)
+        self.normalizer = normalizer or fit_normalizer(frames, samples, cfg.augment, history_frame=cfg.history_frame)
         torch.manual_seed(train.seed)
         self.model = SGDModel(cfg).to(self.device)
         self.ema = EMA(self.model, train.ema_power, train.ema_max_decay)
@@ -148,6 +148,8 @@ class Trainer:
         self.points = torch.from_numpy(frames.points).to(dev)
         self.labels = torch.from_numpy(frames.labels.astype("int64")).to(dev)
         self.h = torch.from_numpy(frames.h).to(dev)
+        self.rotation = torch.from_numpy(frames.rotation).to(dev)
+        self.origin = torch.from_numpy(frames.origin).to(dev)
         self.obs_index = torch.from_numpy(samples.obs_index).to(dev)
         self.action = torch.from_numpy(samples.action).to(dev)
         self.step = 0
@@ -177,6 +179,8 @@ class Trainer:
         """Gather, augment (metric space) and normalise one batch."""
         obs = self.obs_index[idx]
         pts, lab, h, act = self.points[obs], self.labels[obs], self.h[obs], self.action[idx]
+        if self.cfg.history_frame == "current":
+            pts, h = in_current_frame(pts, h, self.rotation[obs], self.origin[obs])
         pts, h, act = augment(pts, h, act, self.cfg.augment, self.gen)
         return pts, lab, self.normalizer.h.normalize(h), self.normalizer.action.normalize(act)
 

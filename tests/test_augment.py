@@ -88,3 +88,54 @@ def test_yaw_draws_cover_the_circle():
     ang = np.arctan2(a2[:, 0, 1].numpy(), a2[:, 0, 0].numpy()) % (2 * math.pi)
     hist = np.histogram(ang, bins=8, range=(0, 2 * math.pi))[0]
     assert hist.min() > 25
+
+
+def test_history_in_the_current_frame_matches_building_it_from_the_base_frame():
+    """`in_current_frame` re-expresses older steps in the current step's reference frame: the same
+    as transforming their base-frame points with the current frame directly (rotations included)."""
+    from sgdapp.policy.augment import yaw_rotations
+    from sgdapp.policy.data import in_current_frame
+
+    g = torch.Generator().manual_seed(3)
+    B, T, N = 4, 3, 16
+    base_pts = torch.rand(B, T, N, 3, generator=g)
+    base_h = torch.rand(B, T, 9, generator=g)
+    R = yaw_rotations(torch.rand(B * T, generator=g) * 6.28).reshape(B, T, 3, 3)  # base-from-reference
+    o = torch.rand(B, T, 3, generator=g)
+
+    def to_ref(p, k):  # (B, ..., 3) base -> step k's reference frame, as sgp.to_reference does
+        return (p - o[:, k].reshape(B, *([1] * (p.dim() - 2)), 3)) @ R[:, k].reshape(B, *([1] * (p.dim() - 3)), 3, 3)
+
+    own_pts = torch.stack([to_ref(base_pts[:, k], k) for k in range(T)], 1)
+    own_h = torch.stack([to_ref(base_h[:, k].reshape(B, 3, 3), k).reshape(B, 9) for k in range(T)], 1)
+    pts, h = in_current_frame(own_pts, own_h, R, o)
+    cur = T - 1
+    want_pts = torch.stack([to_ref(base_pts[:, k], cur) for k in range(T)], 1)
+    want_h = torch.stack([to_ref(base_h[:, k].reshape(B, 3, 3), cur).reshape(B, 9) for k in range(T)], 1)
+    torch.testing.assert_close(pts, want_pts, atol=1e-5, rtol=0)
+    torch.testing.assert_close(h, want_h, atol=1e-5, rtol=0)
+    assert torch.equal(pts[:, -1], own_pts[:, -1])  # the current step is untouched
+    # In the gripper frame (no rotation) the older step's TCP entry is the gripper's motion, reversed.
+    gh = own_h.clone()
+    gh[..., :3] = 0.0
+    _, h2 = in_current_frame(own_pts, gh, torch.eye(3).expand(B, T, 3, 3), o)
+    torch.testing.assert_close(h2[:, 0, :3], o[:, 0] - o[:, -1])
+
+
+def test_config_overrides_are_checked():
+    from sgdapp.policy.config import ConfigError, apply_overrides
+    from sgdapp.policy.presets import make_config
+    from sgdapp.policy.train import TrainConfig
+
+    cfg = make_config()
+    apply_overrides(cfg, ["history_frame=current", "sgp.n_points=512", "n_action_steps=2",
+                          "model.down_dims=[64,128]"], sections=("sgp", "model", "diffusion", "augment"))
+    assert (cfg.history_frame, cfg.sgp.n_points, cfg.n_action_steps, cfg.model.down_dims) == \
+        ("current", 512, 2, (64, 128))
+    train = TrainConfig()
+    apply_overrides(train, ["ema_power=0.8", "lr=1e-3"])
+    assert (train.ema_power, train.lr) == (0.8, 1e-3)
+    for bad in (["sgp.n_pionts=5"], ["n_points=5"], ["sgp.n_points=many"], ["sgp.n_points=1.5"], ["horizon"],
+                ["nosection.x=1"], ["sgp=3"]):
+        with pytest.raises(ConfigError):
+            apply_overrides(make_config(), bad, sections=("sgp", "model", "diffusion", "augment"))

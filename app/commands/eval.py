@@ -29,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", choices=["oracle", "click"], default="oracle",
                    help="labels from the renderer (oracle) or the click segmenter + tracker")
     p.add_argument("--record", type=Path, default=None, help="also log every rollout as an MCAP episode here")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change how the trained network is used: n_action_steps=N (actions executed per "
+                        "chunk) or diffusion.inference_steps=N (DDIM steps)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, default=None, help="write the JSON report to this file too")
@@ -45,6 +48,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from sgdapp.sim.tasks import TASKS
     except (ImportError, RuntimeError) as exc:
         raise CliError(f"{GL_HELP} ({exc})") from None
+    from sgdapp.policy.config import ConfigError
     from sgdapp.policy.errors import PolicyError
 
     if args.task not in TASKS:
@@ -57,8 +61,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError(f"checkpoint folder {args.ckpt} does not exist")
     check_task(args.ckpt, args.task, args.any_task)
     try:
-        policy = load_policy(str(args.ckpt), device=args.device)
-    except PolicyError as exc:
+        policy = load_policy(str(args.ckpt), device=args.device, overrides=args.overrides)
+    except (PolicyError, ConfigError) as exc:
         raise CliError(f"cannot load checkpoint {args.ckpt}: {exc}") from None
     settings = EvalSettings(task=args.task, episodes=args.episodes, seed=args.seed, region_scale=args.region_scale,
                             camera_offset=args.camera_offset, masks=args.masks,

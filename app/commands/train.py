@@ -66,6 +66,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="object labels to treat as background, e.g. a fixed wall that carries no information about "
         "where to go but would take an object's share of the points (default: none); stored in the checkpoint",
     )
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="set any policy or trainer field (repeatable): e.g. history_frame=current, "
+                        "n_action_steps=2, sgp.n_points=512, diffusion.inference_steps=5, train.ema_power=0.8; "
+                        "stored in the checkpoint like every other setting")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; 1 is faster on a busy machine)")
@@ -110,7 +114,7 @@ def choose_threads(requested: int | None) -> int | None:
 def run(args: argparse.Namespace) -> int:
     from sgdapp.app.provenance import training_provenance
     from sgdapp.app.training import crop_text, prepare_frames, usable_entries
-    from sgdapp.policy.config import ConfigError
+    from sgdapp.policy.config import ConfigError, apply_overrides
     from sgdapp.policy.data import make_samples
     from sgdapp.policy.diffusion import count_parameters
     from sgdapp.policy.errors import PolicyError
@@ -131,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
             cfg.sgp.pixel_stride = args.pixel_stride
         if args.background_labels:
             cfg.sgp.background_labels = args.background_labels
+        apply_overrides(cfg, [o for o in args.overrides if not o.startswith("train.")],
+                        sections=("sgp", "model", "diffusion", "augment"))
         cfg.validate()
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
@@ -155,6 +161,10 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.lr:
         train.lr = args.lr
+    try:
+        apply_overrides(train, [o[len("train."):] for o in args.overrides if o.startswith("train.")])
+    except ConfigError as exc:
+        raise CliError(str(exc)) from exc
     try:
         trainer = Trainer(cfg, train, frames, samples, args.out, provenance=training_provenance(args.dataset, entries))
         if args.resume:

@@ -1,0 +1,104 @@
+"""Why an episode failed, read off the rollout's own state.
+
+A success rate says how often a policy fails, not what to fix. Each failed episode is put in
+one class from what the loop recorded at every step: the TCP position, the gripper command, the
+gripper's measured opening and the task object's position. The classes follow the order in
+which a manipulation goes wrong, so the first that applies is the one reported:
+
+grasping tasks (the object must be carried: pick-place, shelf-place, MetaWorld pick tasks)
+  error             the episode ended on a fault (the arm was stopped; see the episode's error)
+  never_closed      the gripper was never commanded closed
+  closed_on_nothing closed at least once, but the object never left the table
+  dropped           lifted, then fell while the gripper was still commanded closed
+  placed_outside    lifted and released by the policy, but not where the task wanted it
+  timed_out_moving  none of the above, and the TCP was still moving at the time limit
+  stalled           none of the above, and the TCP had come to rest
+
+non-grasping tasks (push, sweep-into): error, never_touched (the object never moved),
+timed_out_moving, stalled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+GRASP_CLASSES = ("error", "never_closed", "closed_on_nothing", "dropped", "placed_outside", "timed_out_moving",
+                 "stalled")
+CONTACT_CLASSES = ("error", "never_touched", "timed_out_moving", "stalled")
+FAILURE_CLASSES = tuple(dict.fromkeys(GRASP_CLASSES + CONTACT_CLASSES))
+
+
+@dataclass(frozen=True)
+class FailureThresholds:
+    closed: float = 0.5  # a gripper command at or above this is "close"
+    lifted: float = 0.02  # m the object must rise above where it started to count as carried
+    moved: float = 0.01  # m the object must move (any direction) to count as touched
+    moving: float = 0.002  # m per step of mean TCP speed over the last steps: still moving
+    window: int = 10  # steps the "still moving" test looks at
+
+
+@dataclass
+class EpisodeTrace:
+    """What the loop saw at each step of one episode (append one row per step)."""
+
+    tcp: list[np.ndarray] = field(default_factory=list)
+    gripper_command: list[float] = field(default_factory=list)
+    object_pos: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, tcp_xyz: np.ndarray, gripper_command: float, object_xyz: np.ndarray) -> None:
+        self.tcp.append(np.asarray(tcp_xyz, dtype=np.float64).reshape(3).copy())
+        self.gripper_command.append(float(gripper_command))
+        self.object_pos.append(np.asarray(object_xyz, dtype=np.float64).reshape(3).copy())
+
+    def __len__(self) -> int:
+        return len(self.tcp)
+
+
+def classify_failure(trace: EpisodeTrace, grasping: bool, error: str | None = None,
+                     th: FailureThresholds = FailureThresholds()) -> str:
+    """The failure class of a failed episode (see the module docstring)."""
+    if error:
+        return "error"
+    if len(trace) == 0:
+        return "stalled"
+    tcp = np.stack(trace.tcp)
+    obj = np.stack(trace.object_pos)
+    closed = np.asarray(trace.gripper_command) >= th.closed
+    moving = _still_moving(tcp, th)
+    if not grasping:
+        if np.linalg.norm(obj - obj[0], axis=1).max() < th.moved:
+            return "never_touched"
+        return "timed_out_moving" if moving else "stalled"
+    if not closed.any():
+        return "never_closed"
+    up = obj[:, 2] > obj[0, 2] + th.lifted
+    if not up.any():
+        return "closed_on_nothing"
+    first_up = int(np.argmax(up))
+    after = slice(first_up, None)
+    fell = ~up[after]
+    if fell.any():
+        k = first_up + int(np.argmax(fell))  # the first step the carried object was back down
+        # Released by the policy (opened within the step before it came down) or dropped?
+        released = not closed[max(first_up, k - 1): k + 1].all()
+        return "placed_outside" if released else "dropped"
+    return "timed_out_moving" if moving else "stalled"
+
+
+def _still_moving(tcp: np.ndarray, th: FailureThresholds) -> bool:
+    tail = tcp[-(th.window + 1):]
+    if len(tail) < 2:
+        return False
+    return float(np.linalg.norm(np.diff(tail, axis=0), axis=1).mean()) > th.moving
+
+
+def count_failures(classes: Sequence[str | None]) -> dict[str, int]:
+    """Counts per failure class (successes, given as None, are left out), in the classes' order."""
+    counts = {c: 0 for c in FAILURE_CLASSES}
+    for c in classes:
+        if c is not None:
+            counts[c] += 1
+    return {c: n for c, n in counts.items() if n}

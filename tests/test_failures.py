@@ -1,0 +1,68 @@
+"""Failure classes from synthetic traces whose story is known, step by step."""
+
+from __future__ import annotations
+
+import pytest
+from sgdapp.app.failures import EpisodeTrace, classify_failure, count_failures
+
+TABLE = 0.02  # the object's centre height at rest
+
+
+def trace(rows):
+    """rows of (tcp z, gripper command, object z, tcp x); x moves the TCP sideways."""
+    t = EpisodeTrace()
+    for tz, g, oz, tx in rows:
+        t.add([0.45 + tx, 0.0, tz], g, [0.45, 0.0, oz])
+    return t
+
+
+def still(n, tz=0.1, g=0.0, oz=TABLE):
+    return [(tz, g, oz, 0.0)] * n
+
+
+def test_error_wins_over_everything():
+    assert classify_failure(trace(still(5)), grasping=True, error="RobotError: lost") == "error"
+
+
+def test_never_closed_hovering_open_beside_the_object():
+    rows = [(0.1 - 0.004 * i, 0.0, TABLE, 0.0) for i in range(20)] + still(30, tz=0.02)
+    assert classify_failure(trace(rows), grasping=True) == "never_closed"
+
+
+def test_closed_on_nothing_in_the_air():
+    rows = still(10, tz=0.1) + still(10, tz=0.1, g=1.0) + still(10, tz=0.02, g=0.0)
+    assert classify_failure(trace(rows), grasping=True) == "closed_on_nothing"
+
+
+def test_dropped_while_still_closed():
+    lift = [(0.02 + 0.01 * i, 1.0, TABLE + 0.01 * i, 0.0) for i in range(10)]
+    fall = still(10, tz=0.12, g=1.0, oz=TABLE)
+    assert classify_failure(trace(still(5, tz=0.02, g=1.0) + lift + fall), grasping=True) == "dropped"
+
+
+def test_placed_outside_when_the_policy_opened():
+    lift = [(0.02 + 0.01 * i, 1.0, TABLE + 0.01 * i, 0.0) for i in range(10)]
+    release = [(0.12, 0.0, TABLE + 0.09, 0.0), *still(10, tz=0.12, g=0.0, oz=TABLE)]
+    assert classify_failure(trace(lift + release), grasping=True) == "placed_outside"
+
+
+def test_carrying_at_the_time_limit_moving_or_stalled():
+    lift = [(0.02 + 0.01 * i, 1.0, TABLE + 0.01 * i, 0.0) for i in range(10)]
+    wander = [(0.12, 1.0, TABLE + 0.1, 0.01 * i) for i in range(12)]
+    assert classify_failure(trace(lift + wander), grasping=True) == "timed_out_moving"
+    assert classify_failure(trace(lift + still(12, tz=0.12, g=1.0, oz=TABLE + 0.1)), grasping=True) == "stalled"
+
+
+@pytest.mark.parametrize(("obj_moves", "tcp_moves", "want"), [
+    (False, True, "never_touched"), (True, True, "timed_out_moving"), (True, False, "stalled")])
+def test_pushing_tasks(obj_moves, tcp_moves, want):
+    t = EpisodeTrace()
+    for i in range(20):
+        tcp_x = 0.4 + (0.005 * i if tcp_moves else 0.0)
+        t.add([tcp_x, 0.0, 0.03], 1.0, [0.45 + (0.003 * i if obj_moves else 0), 0, TABLE])
+    assert classify_failure(t, grasping=False) == want
+
+
+def test_counts_skip_successes_and_keep_the_class_order():
+    assert count_failures([None, "dropped", "never_closed", None, "dropped"]) == {"never_closed": 1, "dropped": 2}
+    assert list(count_failures(["stalled", "error"])) == ["error", "stalled"]
