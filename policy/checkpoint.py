@@ -8,11 +8,12 @@ Layout of a checkpoint directory:
   optimizer.safetensors  AdamW moments, torch RNG, epoch order   (for --resume)
   trainer.json           step, train settings, optimizer param groups (for --resume)
   provenance.json        what it was trained on: task(s), dataset, episodes (optional; absent in old ones)
-  manifest.json          written last: file names and sizes; its absence = partial checkpoint
+  manifest.json          written last: file names, sizes and sha256; its absence = partial checkpoint
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Mapping
@@ -75,8 +76,39 @@ def save_checkpoint(
     for name, write in files.items():
         _atomic_write(d / name, write)
     sizes = {name: (d / name).stat().st_size for name in files}
-    _atomic_write(manifest, lambda p: p.write_text(json.dumps({"files": sizes}, indent=2)))
+    digests = {name: _sha256(d / name) for name in files}
+    _atomic_write(manifest, lambda p: p.write_text(json.dumps({"files": sizes, "sha256": digests}, indent=2)))
     return d
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest(d: Path) -> dict[str, Any]:
+    try:
+        data = json.loads((d / MANIFEST).read_text())
+        if not isinstance(data, dict) or not isinstance(data["files"], dict):
+            raise ValueError("no files table")
+        return data
+    except (ValueError, KeyError) as exc:
+        raise CheckpointError(f"{d}/{MANIFEST} is unreadable: {exc}") from exc
+
+
+def verified(directory: Path, name: str) -> Path:
+    """The path of one checkpoint file after checking it against the manifest's sha256, so a
+    same-size corruption (a flipped byte in the weights) is refused at load instead of turning
+    every action into NaN. Checkpoints written before digests were recorded are not checked."""
+    path = directory / name
+    want = _manifest(directory).get("sha256", {}).get(name)
+    if want is not None and _sha256(path) != want:
+        raise CheckpointError(f"checkpoint {directory}: {name} does not match its sha256 in {MANIFEST} "
+                              "(the file was damaged or changed after saving)")
+    return path
 
 
 def check_checkpoint(directory: str | Path, need_trainer: bool = False) -> Path:
@@ -86,10 +118,7 @@ def check_checkpoint(directory: str | Path, need_trainer: bool = False) -> Path:
         raise CheckpointError(f"no checkpoint folder at {d}")
     if not (d / MANIFEST).is_file():
         raise CheckpointError(f"{d} is not a complete checkpoint (no {MANIFEST}: interrupted while saving?)")
-    try:
-        sizes = json.loads((d / MANIFEST).read_text())["files"]
-    except (ValueError, KeyError) as exc:
-        raise CheckpointError(f"{d}/{MANIFEST} is unreadable: {exc}") from exc
+    sizes = _manifest(d)["files"]
     needed = list(REQUIRED) + (["trainer.json", "optimizer.safetensors"] if need_trainer else [])
     for name in needed:
         p = d / name
@@ -119,7 +148,7 @@ def load_provenance(directory: str | Path) -> dict[str, Any]:
 def load_config(directory: str | Path) -> PolicyConfig:
     d = check_checkpoint(directory)
     try:
-        return PolicyConfig.from_json((d / "config.json").read_text())
+        return PolicyConfig.from_json(verified(d, "config.json").read_text())
     except ConfigError as exc:
         raise CheckpointError(f"checkpoint {d}: {exc}") from exc
 
@@ -127,24 +156,27 @@ def load_config(directory: str | Path) -> PolicyConfig:
 def load_weights(directory: str | Path, ema: bool = True) -> dict[str, torch.Tensor]:
     d = check_checkpoint(directory)
     name = "ema.safetensors" if ema else "model.safetensors"
+    path = verified(d, name)
     try:
-        return load_file(str(d / name))
+        return load_file(str(path))
     except Exception as exc:  # safetensors raises its own error types for corrupt files
         raise CheckpointError(f"checkpoint {d}: cannot read {name}: {exc}") from exc
 
 
 def load_normalizer(directory: str | Path, cfg: PolicyConfig) -> Normalizer:
     d = check_checkpoint(directory)
+    path = verified(d, "normalizer.safetensors")
     try:
-        return Normalizer.from_state(load_np(str(d / "normalizer.safetensors")), cfg.h_dim, cfg.action_dim)
+        return Normalizer.from_state(load_np(str(path)), cfg.h_dim, cfg.action_dim)
     except Exception as exc:
         raise CheckpointError(f"checkpoint {d}: bad normaliser statistics: {exc}") from exc
 
 
 def load_trainer(directory: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     d = check_checkpoint(directory, need_trainer=True)
+    trainer, tensors = verified(d, "trainer.json"), verified(d, "optimizer.safetensors")
     try:
-        return json.loads((d / "trainer.json").read_text()), load_file(str(d / "optimizer.safetensors"))
+        return json.loads(trainer.read_text()), load_file(str(tensors))
     except Exception as exc:
         raise CheckpointError(f"checkpoint {d}: cannot read the training state: {exc}") from exc
 

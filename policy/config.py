@@ -224,8 +224,28 @@ def _checked_fields(cls: type, data: dict[str, Any], skip: tuple[str, ...] = ())
             value = data[f.name]
             # JSON has no tuples; the dataclass defaults say which fields are tuples.
             default = f.default if f.default is not dataclasses.MISSING else None
-            out[f.name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+            if isinstance(default, tuple) and isinstance(value, list):
+                value = tuple(value)
+            if default is not None and not _fits(default, value):
+                raise ConfigError(f"{cls.__name__}.{f.name} must be {_kind_name(default)}, got {value!r}")
+            out[f.name] = value
     return out
+
+
+def _fits(default: Any, value: Any) -> bool:
+    """Whether `value` has the kind of the field's default (tuples element by element)."""
+    if isinstance(default, tuple):
+        if not isinstance(value, tuple):
+            return False
+        return not default or all(_same_kind(default[0], v) for v in value)
+    return _same_kind(default, value)
+
+
+def _kind_name(default: Any) -> str:
+    if isinstance(default, tuple):
+        return f"a list of {type(default[0]).__name__}" if default else "a list"
+    name = type(default).__name__
+    return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
 
 
 def _build(cls: type, data: dict[str, Any]) -> Any:
@@ -261,8 +281,8 @@ def apply_overrides(target: Any, assignments: list[str], sections: tuple[str, ..
         current = getattr(obj, leaf)
         if isinstance(current, tuple) and isinstance(value, list):
             value = tuple(value)
-        if current is not None and not _same_kind(current, value):
-            raise ConfigError(f"{name} must be a {type(current).__name__}, got {value!r}")
+        if current is not None and not _fits(current, value):
+            raise ConfigError(f"{name} must be {_kind_name(current)}, got {value!r}")
         setattr(obj, leaf, value)
 
 

@@ -320,8 +320,41 @@ def edited_copy(src, dst, edit):
     (dst / "config.json").write_text(text)
     manifest = json.loads((dst / "manifest.json").read_text())
     manifest["files"]["config.json"] = len(text.encode())
+    if "sha256" in manifest:
+        import hashlib
+
+        manifest["sha256"]["config.json"] = hashlib.sha256(text.encode()).hexdigest()
     (dst / "manifest.json").write_text(json.dumps(manifest))
     return dst
+
+
+def test_same_size_corruption_of_the_weights_is_refused_at_load(trained, tmp_path):
+    """A flipped byte inside the EMA weights keeps the size; the manifest's sha256 catches it (the
+    old loader took it, and every action came out NaN)."""
+    import shutil
+
+    out, _ = trained
+    bad = tmp_path / "flipped"
+    shutil.copytree(out, bad)
+    path = bad / "ema.safetensors"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        Policy.from_checkpoint(bad)
+    Policy.from_checkpoint(out)  # the untouched original still loads
+
+
+@pytest.mark.parametrize(("edit", "needle"), [
+    (lambda c: c.update(horizon="4"), "horizon must be an int"),
+    (lambda c: c["model"].update(down_dims=128), "down_dims must be a list of int"),
+    (lambda c: c["sgp"].update(n_points=256.0), "n_points must be an int"),
+    (lambda c: c["augment"].update(yaw="yes"), "yaw must be a bool"),
+])
+def test_config_with_wrong_types_is_one_clear_error(trained, tmp_path, edit, needle):
+    out, _ = trained
+    with pytest.raises(CheckpointError, match=needle):
+        Policy.from_checkpoint(edited_copy(out, tmp_path / "typed", edit))
 
 
 def test_no_pickle_in_checkpoints(trained):
