@@ -3,26 +3,39 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+MAX_REGION_SCALE = 16.0
+"""The paper's study goes to 6; 16 already spreads the starts over most of the reachable table."""
+MAX_CAMERA_SHIFT = 0.5  # m per axis: a bumped or re-mounted camera, not one in another room
+MAX_CAMERA_TURN = 90.0  # degrees per axis: beyond it the camera no longer looks at the table
 
 
 def camera_offset(text: str) -> tuple[float, ...]:
-    """'tx,ty,tz,rx,ry,rz' in metres and degrees."""
+    """'tx,ty,tz,rx,ry,rz' in metres and degrees, within a bump's reach."""
     from sgdapp.sim.camera import parse_offset
 
     try:
-        return parse_offset(text)
+        values = parse_offset(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+    if max(abs(v) for v in values[:3]) > MAX_CAMERA_SHIFT or max(abs(v) for v in values[3:]) > MAX_CAMERA_TURN:
+        raise argparse.ArgumentTypeError(
+            f"camera offset {text!r} is out of range: at most {MAX_CAMERA_SHIFT} m and {MAX_CAMERA_TURN:.0f} "
+            "degrees per axis")
+    return values
 
 
 def region_scale(text: str) -> float:
-    """A region scale k > 0 (the start region's area times k)."""
+    """A region scale k in (0, MAX_REGION_SCALE] (the start region's area times k)."""
+    import math
+
     try:
         k = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"region scale must be a number, got {text!r}") from None
-    if not k > 0:
-        raise argparse.ArgumentTypeError(f"region scale must be > 0, got {text}")
+    if not (math.isfinite(k) and 0 < k <= MAX_REGION_SCALE):
+        raise argparse.ArgumentTypeError(f"region scale must be in (0, {MAX_REGION_SCALE:g}], got {text}")
     return k
 
 
@@ -60,3 +73,14 @@ def label_list(text: str) -> tuple[int, ...]:
     if not labels or min(labels) < 1:
         raise argparse.ArgumentTypeError(f"labels must be object labels (1 and up), got {text!r}")
     return tuple(sorted(labels))
+
+
+def checkpoint_folder(path: Path) -> Path:
+    """The --ckpt folder, or a CliError saying what is wrong with the path (missing, a file)."""
+    from sgdapp.app.errors import CliError
+
+    if path.is_file():
+        raise CliError(f"--ckpt {path} is a file; give the checkpoint folder that `sgdapp train --out` wrote")
+    if not path.is_dir():
+        raise CliError(f"checkpoint folder {path} does not exist")
+    return path

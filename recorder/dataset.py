@@ -116,6 +116,10 @@ class Dataset:
             return cls.open(root, strict=False)
         if root.exists() and not root.is_dir():
             raise DatasetError(f"{root}: exists and is not a folder")
+        if root.is_dir() and _holds_other_files(root):
+            # Never write a dataset's files among someone else's (a typo in --out, a home folder).
+            raise DatasetError(f"{root}: the folder exists, holds other files and is not a dataset (no {INDEX_NAME}); "
+                               "choose a new or empty folder")
         (root / EPISODES).mkdir(parents=True, exist_ok=True)
         ds = cls(root, {"format": FORMAT, "version": 1, "name": name or root.name, "created": _now(),
                         "episodes": []})
@@ -426,3 +430,12 @@ class _Lock:
             fh.truncate()
             fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
             fh.close()
+
+
+def _holds_other_files(root: Path) -> bool:
+    """Anything in `root` but what an interrupted `Dataset.create` leaves (the lock, an empty episodes folder)."""
+    for p in root.iterdir():
+        if p.name == LOCK_NAME or (p.name == EPISODES and p.is_dir() and not any(p.iterdir())):
+            continue
+        return True
+    return False

@@ -12,6 +12,7 @@ import os
 import sys
 from pathlib import Path
 
+from sgdapp.app.arg_types import checkpoint_folder
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_tasks
 
@@ -50,8 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _check(args: argparse.Namespace) -> None:
     if args.episodes < 1 or args.max_steps < 1:
         raise CliError("--episodes and --max-steps must be at least 1")
-    if not args.ckpt.is_dir():
-        raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+    checkpoint_folder(args.ckpt)
     if args.mask == "oracle" and args.robot != "sim":
         raise CliError("--mask oracle needs the stand-in's renderer (--robot sim); use --mask click")
     if args.headless and args.mask == "click" and not args.points:

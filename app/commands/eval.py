@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sgdapp.app.arg_types import camera_offset, region_scale
+from sgdapp.app.arg_types import camera_offset, checkpoint_folder, region_scale
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
@@ -57,8 +57,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError("--episodes must be at least 1")
     if args.uncalibrated and not any(args.camera_offset):
         raise CliError("--uncalibrated needs a --camera-offset: without one the calibration is right")
-    if not args.ckpt.is_dir():
-        raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+    checkpoint_folder(args.ckpt)
     check_task(args.ckpt, args.task, args.any_task)
     try:
         policy = load_policy(str(args.ckpt), device=args.device, overrides=args.overrides)

@@ -13,7 +13,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from sgdapp.app.arg_types import camera_offset, region_scale
+from sgdapp.app.arg_types import camera_offset, checkpoint_folder, region_scale
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
@@ -84,8 +84,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
     if args.ckpt is not None:
-        if not args.ckpt.is_dir():
-            raise CliError(f"checkpoint folder {args.ckpt} does not exist")
+        checkpoint_folder(args.ckpt)
         check_task(args.ckpt, f"metaworld/{args.task}", args.any_task)  # the recorder's name for its demos
     demo_seeds = None
     if args.demos is not None:
