@@ -14,6 +14,9 @@ action into a target the same way (`drivers.motion.step_goal`).
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import threading
 
 import numpy as np
@@ -47,6 +50,11 @@ class ServoLoop:
 
     # -- the thread ------------------------------------------------------------------------------
     def _run(self) -> None:
+        # Best effort: a higher scheduling priority for this one thread where the OS allows it (root or
+        # CAP_SYS_NICE), so the loop's other work (inference, rendering, OpenCV's worker threads) cannot
+        # starve the stream. Without the privilege nothing changes.
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
         try:
             while not self._stop.is_set():
                 with self._lock:
@@ -66,11 +74,16 @@ class ServoLoop:
                     self._cond.notify_all()
 
     def __enter__(self) -> ServoLoop:
+        # The GIL is handed between threads every `switchinterval` (5 ms by default) when the other
+        # thread runs Python; a millisecond keeps the 2 ms cycle's wait for it short.
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, 0.001))
         self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+        sys.setswitchinterval(self._switch)
         if exc[0] is None:
             self._raise_fault()
 
