@@ -61,6 +61,22 @@ def test_deterministic_for_a_seed(tmp_path):
     assert c.run() != la
 
 
+def test_two_thread_training_is_repeatable(tmp_path):
+    """The main job trains on a fixed two threads so a newcomer gets the printed figure: with the same
+    thread count, two runs are bit for bit the same (batches big enough for torch to split)."""
+    torch.set_num_threads(2)
+    cfg = small_cfg(n_points=128)
+    frames = build_frames([reach_episode(i, steps=20) for i in range(3)], cfg)
+    runs = []
+    for name in ("a", "b"):
+        train = TrainConfig(steps=5, batch_size=48, warmup_steps=2, checkpoint_every=0, device="cpu", threads=2)
+        tr = Trainer(cfg, train, frames, make_samples(frames, cfg), tmp_path / name)
+        runs.append((tr.run(), weights(tr)))
+    assert runs[0][0] == runs[1][0]
+    for k, v in runs[0][1].items():
+        torch.testing.assert_close(v, runs[1][1][k], rtol=0, atol=0)
+
+
 def test_resume_continues_the_same_run(tmp_path):
     straight = make_trainer(tmp_path / "s", 8)
     ls = straight.run()

@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="training steps (default %(default)s: ~8 min on 2 quiet cores)")
     p.add_argument("--points", type=int, default=256, help="points per cloud (default %(default)s)")
     p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--threads", type=int, default=2,
+                   help="training threads (default %(default)s). A fixed count makes the run repeatable: with the "
+                        "same count, training is bit-for-bit the same on a busy or an idle machine")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes")
     p.add_argument("--region-scale", type=float, default=1.0, help="evaluate with the start region scaled by k")
     p.add_argument("--seed", type=int, default=0)
@@ -68,7 +71,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     trained = out / "checkpoint.done"  # written only after the train stage finished
     if not trained.exists():
         train = ["train", str(demos), "--out", str(ckpt), "--preset", args.preset, "--seed", str(args.seed),
-                 "--points", str(args.points), "--headless"]
+                 "--points", str(args.points), "--threads", str(args.threads), "--headless"]
         train += ["--steps", str(args.steps)]
         if args.batch is not None:
             train += ["--batch", str(args.batch)]
