@@ -67,7 +67,7 @@ def _numbers(value: object, n: int, what: str) -> tuple[float, ...]:
 
 def parse_cell(data: object, source: str = "cell file") -> CellConfig:
     """Validate a decoded cell file (see the module docstring) into a CellConfig."""
-    from sgdapp.drivers.ur5e_model import JOINT_LOWER, JOINT_UPPER
+    from sgdapp.drivers.ur5e.model import JOINT_LOWER, JOINT_UPPER
 
     if not isinstance(data, dict):
         raise CellError(f"{source}: expected a JSON object with home_q and workspace")

@@ -1,18 +1,29 @@
-"""Closed-loop evaluation in the stand-in: rollouts, success rates and Wilson intervals."""
+"""Closed-loop evaluation of a policy in any `Env`: rollouts, success rates, Wilson intervals.
+
+`evaluate(env, policy, settings)` is the one harness: the stand-in (`sgdapp eval`), MetaWorld
+(`sgdapp metaworld eval`) and the benchmarks all report through it, with one `EvalReport`
+whose scene fields say what was varied (None where a setting does not apply).
+"""
 
 from __future__ import annotations
 
+import json
 import math
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
 
-import numpy as np
-from sgdapp.app.rollout import ChunkPolicy, Labeler, OracleLabeler, RolloutConfig, StepRecord, run_episode
+from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, Labeler, OracleLabeler, StepRecord, run_episode
 from sgdapp.app.seeds import eval_seeds
-from sgdapp.drivers.interfaces import Camera, CameraFrame, CameraInfo
+from sgdapp.drivers.interfaces import Env
+
+if TYPE_CHECKING:
+    from sgdapp.sim.env import SimEnv
+
+E = TypeVar("E", bound=Env)
 
 Z95 = 1.959963984540054
 
@@ -35,15 +46,16 @@ class EvalSettings:
     task: str
     episodes: int = 20
     seed: int = 0
+    masks: str = "oracle"  # oracle | click
+    loop: EpisodeSettings = field(default_factory=EpisodeSettings)
+    # The scene: how the env was built (the stand-in's builder reads them; the report keeps them).
     region_scale: float = 1.0
     camera_offset: tuple[float, float, float, float, float, float] = (0.0,) * 6
-    masks: str = "oracle"  # oracle | click
     width: int = 320
     height: int = 240
     calibrated: bool = True
-    """False: the camera is moved by `camera_offset` but the policy is given its nominal pose, as
-    after a bump nobody re-calibrated, so every back-projected point is displaced; with True the
-    policy back-projects with the moved camera's true extrinsics."""
+    """False: the policy is given the camera's nominal pose although it was moved by
+    `camera_offset` (see `sim.env.SimConfig.calibrated`)."""
 
 
 @dataclass
@@ -69,98 +81,80 @@ class EvalReport:
     calibrated: bool
     masks: str
     seeds: list[int]
-    per_episode: list[dict]
+    per_episode: list[dict[str, Any]]
     mean_steps_to_success: float | None
     wall_s: float
+    max_steps: int | None = None
+    gripper_threshold: float | None = None
     machine: str = field(default_factory=lambda: f"{platform.machine()} {platform.processor()}".strip())
     checkpoint: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
 EpisodeHook = Callable[[int, StepRecord], None]  # (seed, record)
 
 
-class StaleCalibration:
-    """A camera that has moved since it was calibrated: frames from where it is now, and the
-    pose it had when calibrated as its extrinsics."""
-
-    def __init__(self, camera: Camera, calibrated_pose: np.ndarray) -> None:
-        self.camera = camera
-        self.calibrated_pose = np.array(calibrated_pose, dtype=np.float64)
-
-    @property
-    def info(self) -> CameraInfo:
-        return replace(self.camera.info, T_base_camera=self.calibrated_pose.copy())
-
-    def read(self) -> CameraFrame:
-        return self.camera.read()
-
-    def close(self) -> None:
-        self.camera.close()
-
-
-def make_labeler(kind: str, env) -> Labeler:
+def make_labeler(kind: str, n_objects: int) -> Labeler:
     if kind == "oracle":
         return OracleLabeler()
     if kind == "click":
         from sgdapp.app.masking import ClickTrackLabeler
 
-        return ClickTrackLabeler(n_objects=len(env.task.labelled_bodies))
+        return ClickTrackLabeler(n_objects=n_objects)
     raise ValueError(f"unknown mask source {kind!r}; use oracle or click")
 
 
-def evaluate(policy: ChunkPolicy, settings: EvalSettings, checkpoint: str | None = None,
-             on_step: EpisodeHook | None = None, on_episode: Callable[[EpisodeReport], None] | None = None,
-             episode_started: Callable[[int, object], None] | None = None,
-             episode_finished: Callable[[int, object, EpisodeReport], None] | None = None) -> EvalReport:
-    """Roll `policy` out on `settings.episodes` fresh evaluation seeds of the stand-in."""
-    from sgdapp.sim.env import SimConfig, SimEnv
+def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: str | None = None,
+             n_objects: int = 1, on_step: EpisodeHook | None = None,
+             on_episode: Callable[[EpisodeReport], None] | None = None,
+             episode_started: Callable[[int, E], None] | None = None,
+             episode_finished: Callable[[int, E, EpisodeReport], None] | None = None) -> EvalReport:
+    """Roll `policy` out in `env` on `settings.episodes` fresh evaluation seeds (never demo seeds).
 
-    env = SimEnv(settings.task, SimConfig(width=settings.width, height=settings.height,
-                                          region_scale=settings.region_scale,
-                                          camera_offset=settings.camera_offset))
-    camera = env.camera
-    if not settings.calibrated:
-        camera = StaleCalibration(env.camera, env.config.camera().nominal_pose)
+    `n_objects` is how many objects the click masks segment. The caller owns (and closes) `env`.
+    """
     seeds = eval_seeds(settings.seed, settings.episodes)
     reports: list[EpisodeReport] = []
     t0 = time.perf_counter()
-    try:
-        for seed in seeds:
-            env.reset(seed)
-            labeler = make_labeler(settings.masks, env)
-            if episode_started is not None:
-                episode_started(seed, env)
-            hook = None if on_step is None else (lambda rec, s=seed: on_step(s, rec))
-            res = run_episode(env.robot, camera, policy, labeler,
-                              RolloutConfig(max_steps=env.time_limit_steps), success=env.success, on_step=hook)
-            ms = sorted(res.policy_ms)
-            rep = EpisodeReport(seed=seed, success=res.success, steps=res.steps,
-                                steps_to_success=res.steps_to_success, error=res.error,
-                                policy_ms_median=ms[len(ms) // 2] if ms else None)
-            reports.append(rep)
-            if episode_finished is not None:
-                episode_finished(seed, env, rep)
-            if on_episode is not None:
-                on_episode(rep)
-    finally:
-        env.close()
+    for seed in seeds:
+        first = env.reset(seed)
+        if episode_started is not None:
+            episode_started(seed, env)
+        hook = None if on_step is None else (lambda rec, s=seed: on_step(s, rec))
+        res = run_episode(env, policy, make_labeler(settings.masks, n_objects), first, settings.loop, on_step=hook)
+        ms = sorted(res.policy_ms)
+        rep = EpisodeReport(seed=seed, success=res.success, steps=res.steps, steps_to_success=res.steps_to_success,
+                            error=res.error, policy_ms_median=ms[len(ms) // 2] if ms else None)
+        reports.append(rep)
+        if episode_finished is not None:
+            episode_finished(seed, env, rep)
+        if on_episode is not None:
+            on_episode(rep)
     k = sum(r.success for r in reports)
     lo, hi = wilson_interval(k, len(reports))
     done = [r.steps_to_success for r in reports if r.steps_to_success is not None]
     return EvalReport(task=settings.task, episodes=len(reports), successes=k, success_rate=k / len(reports),
                       ci95_low=lo, ci95_high=hi, region_scale=settings.region_scale,
                       camera_offset=list(settings.camera_offset), calibrated=settings.calibrated,
-                      masks=settings.masks, seeds=seeds,
-                      per_episode=[asdict(r) for r in reports],
+                      masks=settings.masks, seeds=seeds, per_episode=[asdict(r) for r in reports],
                       mean_steps_to_success=sum(done) / len(done) if done else None,
-                      wall_s=time.perf_counter() - t0, checkpoint=checkpoint)
+                      wall_s=time.perf_counter() - t0,
+                      max_steps=settings.loop.max_steps if settings.loop.max_steps is not None else env.max_steps,
+                      gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint)
+
+
+def standin_env(settings: EvalSettings) -> SimEnv:
+    """The stand-in scene `settings` describe (region, camera offset, image size, calibration)."""
+    from sgdapp.sim.env import SimConfig, SimEnv
+
+    return SimEnv(settings.task, SimConfig(width=settings.width, height=settings.height,
+                                           region_scale=settings.region_scale, camera_offset=settings.camera_offset,
+                                           calibrated=settings.calibrated))
 
 
 def save_report(report: EvalReport, path: Path) -> None:
-    import json
-
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report.to_dict(), indent=2))

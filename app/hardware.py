@@ -1,11 +1,8 @@
-"""Hardware selection (`--robot sim|ur5e --host H`, `--camera sim|realsense`) and the streamed step source.
+"""Hardware selection (`--robot sim|ur5e --host H`, `--camera sim|realsense`).
 
 `build_rig` turns the command-line choice into a `Rig`: a `Robot`, a `Camera` and, in the
-stand-in, the `SimEnv` that owns scene resets and success checks. `RigSource` is the
-`StepSource` the interactive recorder and the deploy screen step at 10 Hz: every action becomes
-a TCP target for the Ruckig `MotionStreamer`, which is stepped once per 2 ms control cycle.
-A halt request is checked before every cycle, so the arm is stopped within one control cycle
-of the stop key, whatever the 10 Hz step is doing.
+stand-in, the `SimEnv` that owns scene resets and success checks. `app.rig_env.RigEnv` runs
+episodes on a rig.
 """
 
 from __future__ import annotations
@@ -23,23 +20,11 @@ import numpy as np
 from sgdapp.app.cell import CellConfig, CellError, default_cell, load_cell
 from sgdapp.app.errors import CliError
 from sgdapp.drivers.interfaces import (
-    Action,
     Camera,
     CameraFrame,
     CameraInfo,
-    Observation,
     Robot,
-    RobotState,
-    UnreachableTargetError,
 )
-from sgdapp.drivers.motion import (
-    MotionStreamer,
-    StreamerConfig,
-    WorkspaceBox,
-    actions_to_targets,
-    stream_joint_move,
-)
-from sgdapp.sim.workspace import sim_streamer_config
 
 ROBOTS = ("sim", "ur5e")
 CAMERAS = ("sim", "realsense")
@@ -117,7 +102,7 @@ class RigSpec:
         if not 0 <= offset <= 65535 - 63352:
             raise CliError("--port-offset must keep every port below 65536")
         if offset:
-            from sgdapp.drivers.mock_ur import MockPorts
+            from sgdapp.drivers.mock_ur.controller import MockPorts
 
             kw["ports"] = MockPorts().offset(offset)
         kw.update(overrides)
@@ -180,14 +165,14 @@ def _sim_env(spec: RigSpec):
 
 def _ur5e(spec: RigSpec) -> Robot:
     try:
-        from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
+        from sgdapp.drivers.ur5e.robot import UR5eConfig, UR5eRobot
     except ImportError as exc:
         raise HardwareError(f"the UR5e driver is not available in this build: {exc}") from exc
     from sgdapp.drivers.interfaces import RobotError
 
     extra: dict[str, Any] = {}
     if spec.watchdog is not None:
-        from sgdapp.drivers.urscript import ProgramConfig
+        from sgdapp.drivers.ur5e.urscript import ProgramConfig
 
         extra["program"] = ProgramConfig(watchdog=spec.watchdog)
     if spec.sync_timeout is not None:
@@ -284,145 +269,3 @@ class MirroredSimCamera:
 def home_pose(rig: Rig) -> np.ndarray:
     """The pose the reset phase returns to: the cell's home (the stand-in's: above the table)."""
     return rig.cell_config.home_tcp()
-
-
-class RigSource:
-    """A 10 Hz `StepSource` over a rig: actions go through the motion streamer to the robot.
-
-    `halt()` (any thread) stops the arm before the next 2 ms cycle and ends the current step;
-    `cycles_after_halt` counts servo cycles issued after a halt was requested (always 0 or 1).
-    """
-
-    def __init__(self, rig: Rig, control_hz: float = 10.0, max_steps: int | None = None,
-                 box: WorkspaceBox | None = None) -> None:
-        self.rig = rig
-        box = box if box is not None else rig.cell_config.box
-        self.control_hz = control_hz
-        self._max_steps = max_steps
-        period = float(rig.robot.period)
-        # The stand-in moves through the very stream its demos and evaluations use; a real arm gets
-        # the streamer's conservative default limits.
-        config = sim_streamer_config(period, box) if rig.kind == "sim" else StreamerConfig(period=period, box=box)
-        self.streamer = MotionStreamer(config, rig.robot.state().tcp)
-        self.cycles_per_step = max(1, round(1.0 / (control_hz * period)))
-        self.steps = 0
-        self.halted = threading.Event()
-        self._halt_seen = False
-        self.cycles_after_halt = 0
-        self.gripper = 0.0
-        self._sent_gripper: float | None = None
-        self.last_state: RobotState | None = None
-        self.warning = ""
-        if rig.kind == "sim" and rig.env is not None and rig.env.seed is None:
-            reset_scene(rig.env, 0)  # a fresh MuJoCo model is not at home until its first reset
-            self.streamer.reset(rig.robot.state().tcp)
-
-    @property
-    def camera_info(self) -> CameraInfo:
-        return self.rig.camera.info
-
-    @property
-    def max_steps(self) -> int:
-        if self._max_steps is not None:
-            return self._max_steps
-        return self.rig.env.time_limit_steps if self.rig.env is not None else 600
-
-    @property
-    def done(self) -> bool:
-        return self.steps >= self.max_steps or self.halted.is_set()
-
-    def halt(self) -> None:
-        self.halted.set()
-
-    def clear_halt(self) -> None:
-        self.halted.clear()
-        self._halt_seen = False
-
-    def reset(self, seed: int) -> Observation:
-        """New episode: the stand-in resets its scene; a real arm is driven home first."""
-        self.clear_halt()
-        self.steps = 0
-        if self.rig.env is not None and self.rig.kind == "sim":
-            reset_scene(self.rig.env, seed)
-            self._sent_gripper, self.gripper = None, 0.0  # the scene reset opened the gripper
-        else:
-            self.go_home()
-        self.pause()
-        return self.observe()
-
-    def pause(self) -> None:
-        """About to stop streaming for a while (file I/O, inference, waiting for keys): tell a real
-        controller to hold still, so its 100 ms watchdog does not halt the arm. The next servo
-        command resumes streaming."""
-        hold = getattr(self.rig.robot, "hold", None)
-        if hold is not None:
-            hold()
-        self.streamer.reset(self.rig.robot.state().tcp)
-
-    def go_home(self, max_s: float = 30.0) -> None:
-        """Drive the arm to the cell's home joints from wherever it is, in joint space (as a UR's
-        moveJ): a real arm starts where it was left, possibly outside the workspace box or with
-        another tool orientation, where a Cartesian stream could not start. The halt key works
-        throughout; the Cartesian stream restarts from wherever the arm ends up."""
-        self.set_gripper(0.0)
-        try:
-            stream_joint_move(self.rig.robot, np.asarray(self.rig.cell_config.home_q), timeout=max_s,
-                              should_stop=self.halted.is_set)
-        finally:
-            self._halt_seen = self.halted.is_set()
-            self.streamer.reset(self.rig.robot.state().tcp)
-
-    def _cycle(self) -> bool:
-        """One control cycle; False once halted (the arm has been told to stop)."""
-        if self.halted.is_set():
-            if not self._halt_seen:
-                self._halt_seen = True
-                self.rig.robot.stop()
-                self.last_state = self.rig.robot.sync()
-                self.streamer.reset(self.last_state.tcp)
-            return False
-        self.rig.robot.servo_tcp(self.streamer.step())
-        self.last_state = self.rig.robot.sync()
-        if self.halted.is_set():
-            self.cycles_after_halt += 1
-        return True
-
-    def step(self, action: Action) -> Observation:
-        # Deltas apply to the measured TCP, as in SimEnv and the rollout (see drivers.motion.stream_chunk).
-        measured = (self.last_state or self.rig.robot.state()).tcp[:3, 3]
-        goal = actions_to_targets(measured, [action], self.streamer.config, self.streamer.target[3])[0]
-        self.streamer.set_target(goal[:3], goal[3])
-        self.set_gripper(action.gripper)  # a real gripper command is a socket round trip: only on change
-        try:
-            for _ in range(self.cycles_per_step):
-                if not self._cycle():
-                    break
-        except UnreachableTargetError as exc:  # the arm was stopped; hold here and say why
-            self.warning = f"target out of reach, arm held: {exc}"
-            self.streamer.reset(self.rig.robot.state().tcp)
-        self.steps += 1
-        return self.observe()
-
-    def set_gripper(self, value: float) -> None:
-        """Gripper command outside a step (idle toggling), sent only when it changes."""
-        value = float(np.clip(value, 0.0, 1.0))
-        if value != self._sent_gripper:
-            self.gripper = self._sent_gripper = value
-            self.rig.robot.set_gripper(value)
-
-    def idle(self, action: Action) -> Observation:
-        """A step outside an episode (jogging, live view): not counted towards the time limit."""
-        obs = self.step(action)
-        self.steps -= 1
-        return obs
-
-    def observe(self) -> Observation:
-        s = self.rig.robot.state()
-        f = self.rig.camera.read()
-        cam = self.rig.camera.info
-        return Observation(t=s.t, rgb=f.rgb, depth=f.depth, K=cam.K, T_base_camera=cam.T_base_camera, q=s.q,
-                           tcp=s.tcp, gripper=s.gripper, h=s.h, labels=f.labels,
-                           extras={"qd": s.qd, "fingertips": s.fingertips})
-
-    def success(self) -> bool:
-        return bool(self.rig.env.success()) if self.rig.kind == "sim" and self.rig.env is not None else False

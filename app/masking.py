@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 from sgdapp.drivers.interfaces import Observation
-from sgdapp.policy.segment import (
+from sgdapp.policy.perception.match import Match, describe, match_objects
+from sgdapp.policy.perception.segment import (
     ROBOT_LABEL,
     ClickPoint,
     Frame,
@@ -38,7 +39,6 @@ from sgdapp.policy.segment import (
     label_ious,
     oracle_mapping,
 )
-from sgdapp.policy.segment_match import Match, describe, match_objects
 from sgdapp.recorder.dataset import Dataset, DatasetError, EpisodeEntry
 from sgdapp.recorder.reader import EpisodeArrays, EpisodeError, EpisodeReader
 
@@ -70,7 +70,7 @@ class MaskOptions:
 def make_segmenter(name: str, checkpoint: Path | None = None, sam_model: str | None = None) -> Segmenter:
     """A segmenter by name; `sam` needs a checkpoint file (the project never downloads weights)."""
     if name == "click":
-        from sgdapp.policy.segment_click import ClickSegmenter
+        from sgdapp.policy.perception.click import ClickSegmenter
 
         return ClickSegmenter()
     if name == "oracle":
@@ -79,7 +79,7 @@ def make_segmenter(name: str, checkpoint: Path | None = None, sam_model: str | N
         if checkpoint is None:
             raise MaskingError("the sam segmenter needs --checkpoint PATH (a SAM or MobileSAM state dict); "
                                "sgdapp never downloads weights")
-        from sgdapp.policy.segment_sam import SamSegmenter
+        from sgdapp.policy.perception.sam import SamSegmenter
 
         try:
             return SamSegmenter.from_checkpoint(checkpoint, model_type=sam_model)
@@ -91,18 +91,18 @@ def make_segmenter(name: str, checkpoint: Path | None = None, sam_model: str | N
 def make_tracker(name: str, checkpoint: Path | None = None) -> Tracker:
     """A tracker by name; `cutie` needs a checkpoint file."""
     if name == "reproject":
-        from sgdapp.policy.track import ReprojectTracker
+        from sgdapp.policy.perception.tracker import ReprojectTracker
 
         return ReprojectTracker()
     if name == "oracle":
-        from sgdapp.policy.track import OracleTracker
+        from sgdapp.policy.perception.tracker import OracleTracker
 
         return OracleTracker()
     if name == "cutie":
         if checkpoint is None:
             raise MaskingError("the cutie tracker needs a checkpoint (--checkpoint, or --tracker-checkpoint "
                                "when the segmenter takes one too); sgdapp never downloads weights")
-        from sgdapp.policy.track_cutie import CutieTracker
+        from sgdapp.policy.perception.cutie import CutieTracker
 
         try:
             return CutieTracker.from_checkpoint(checkpoint)

@@ -1,28 +1,24 @@
-"""The closed loop shared by `sgdapp deploy` and `sgdapp eval`.
+"""The one closed loop: `sgdapp eval`, `sgdapp deploy` and the MetaWorld benchmark all run it.
 
-Every 10 Hz step: read the camera and the robot, label the frame (oracle, or the first-frame
-mask tracked onwards), keep the last `n_obs` observations, ask the policy for a chunk when
-the previous one is used up, and execute the chunk's next action through the same path as on
-the real arm: the delta becomes a TCP target clamped to the workspace box, Ruckig streams it
-at the controller rate, and the robot servos to it. Any fault (a NaN from the policy, an
-unreachable target, a lost robot) stops the arm and ends the episode as a failure, with the
-reason kept.
+Every control step: label the observation (oracle, or the first-frame mask tracked onwards),
+keep the last `n_obs` observations, ask the policy for a chunk when the previous one is used
+up, and hand the chunk's next action to the `Env`, which moves the arm the way every
+environment does (the delta becomes a TCP target clamped to the workspace box, Ruckig streams
+it at the controller rate, the robot servos to it). Any fault (a NaN from the policy, an
+unreachable target, a lost robot) ends the episode as a failure with the arm stopped and the
+exception kept.
 """
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
-from sgdapp.drivers.interfaces import Action, Camera, Observation, Robot, RobotError
-from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, stream_chunk
-from sgdapp.drivers.servo_loop import ServoLoop
-from sgdapp.sim.workspace import sim_streamer_config
+from sgdapp.drivers.interfaces import Action, Env, Observation, RobotError
 
 
 class ChunkPolicy(Protocol):
@@ -43,7 +39,7 @@ def observation_arrays(obs: Observation) -> dict[str, np.ndarray | None]:
 class PolicyAdapter:
     """Wraps `sgdapp.policy.inference.Policy` (arrays in, arrays out) as a `ChunkPolicy`."""
 
-    def __init__(self, policy) -> None:
+    def __init__(self, policy: Any) -> None:
         self.policy = policy
         self.n_obs_steps = int(policy.cfg.n_obs_steps)
 
@@ -59,16 +55,12 @@ class PolicyAdapter:
 
 
 def load_policy(checkpoint: str, device: str = "auto", seed: int = 0, threads: int = 1) -> PolicyAdapter:
-    """Load a checkpoint for the control loop.
-
-    Inference runs at batch 1, where torch's intra-op threads cost far more than they save on a
-    CPU (measured: 50 ms with one thread, 200 ms median and 1.4 s p95 with two), so one thread.
-    """
+    """Load a checkpoint for the control loop, with `threads` torch threads (inference runs at
+    batch 1, where extra intra-op threads cost more than they save on a CPU)."""
     import torch
     from sgdapp.policy.inference import Policy
 
     torch.set_num_threads(threads)
-
     return PolicyAdapter(Policy.from_checkpoint(checkpoint, device=device, seed=seed))
 
 
@@ -81,30 +73,23 @@ class Labeler(Protocol):
 
 
 class OracleLabeler:
-    """The stand-in renderer's segmentation, objects 1..N and the robot label kept."""
+    """The renderer's segmentation (the stand-in, MetaWorld): objects 1..N, the robot's label kept."""
 
     def first(self, obs: Observation) -> np.ndarray:
         if obs.labels is None:
-            raise ValueError("oracle labels need a camera that renders segmentation (the stand-in)")
+            raise ValueError("oracle labels need a camera that renders segmentation (a simulator)")
         return obs.labels
 
     next = first
 
 
-
-
 @dataclass(frozen=True)
-class RolloutConfig:
-    max_steps: int = 200
-    control_hz: float = 10.0
-    gripper_threshold: float | None = 0.5  # demos are binary open/closed; None passes values through
+class EpisodeSettings:
+    max_steps: int | None = None  # None: the env's time limit
+    gripper_threshold: float | None = 0.5
+    """Demos recorded by a UR5e gripper are binary open/closed, so the command is thresholded;
+    None passes it through (MetaWorld's experts use graded grab efforts: push closes to 0.6)."""
     extra_steps: int = 0  # steps to keep going after success
-    # A real controller halts the arm when no target arrives for its watchdog time (100 ms), and a
-    # step's other work (camera, tracker, log, inference) takes longer on a small CPU: stream from a
-    # thread of its own for the whole episode (drivers.servo_loop). Off for the stand-in, whose time
-    # only advances when it is stepped (deterministic).
-    servo_thread: bool = False
-    streamer: StreamerConfig = field(default_factory=sim_streamer_config)  # the stand-in's; a real cell passes its own
 
 
 @dataclass
@@ -121,17 +106,8 @@ class RolloutResult:
     steps_to_success: int | None
     error: str | None = None
     policy_ms: list[float] = field(default_factory=list)
-    fault: Exception | None = field(default=None, repr=False, compare=False)
+    fault: BaseException | None = field(default=None, repr=False, compare=False)
     """The exception that ended the episode (typed; `error` is its one-line text)."""
-
-
-def observe(robot: Robot, camera: Camera) -> Observation:
-    state = robot.state()
-    frame = camera.read()
-    info = camera.info
-    return Observation(t=state.t, rgb=frame.rgb, depth=frame.depth, K=info.K, T_base_camera=info.T_base_camera,
-                       q=state.q, tcp=state.tcp, gripper=state.gripper, h=state.h, labels=frame.labels,
-                       extras={"qd": state.qd, "fingertips": state.fingertips})
 
 
 def _with_labels(obs: Observation, labels: np.ndarray) -> Observation:
@@ -139,65 +115,59 @@ def _with_labels(obs: Observation, labels: np.ndarray) -> Observation:
                        tcp=obs.tcp, gripper=obs.gripper, h=obs.h, labels=labels, extras=obs.extras)
 
 
-def run_episode(robot: Robot, camera: Camera, policy: ChunkPolicy, labeler: Labeler, config: RolloutConfig,
-                success: Callable[[], bool] | None = None,
+def run_episode(env: Env, policy: ChunkPolicy, labeler: Labeler, first: Observation,
+                settings: EpisodeSettings = EpisodeSettings(),
                 on_step: Callable[[StepRecord], None] | None = None,
-                should_stop: Callable[[], bool] | None = None,
-                dry_run: bool = False) -> RolloutResult:
-    """Run the policy until success, the step limit, a stop request or a fault.
+                should_stop: Callable[[], bool] | None = None) -> RolloutResult:
+    """Run the policy from `first` (the observation after `env.reset`) until success, the step
+    limit, a stop request or a fault; `env.end_episode` is called in every case.
 
-    `on_step` sees every observation with the action chosen for it (for logging and the live
-    view). With `dry_run` the loop observes and plans but sends nothing to the arm.
+    `on_step` sees every observation with the action chosen for it (for logging and the live view).
     """
     policy.reset()
     history: deque[Observation] = deque(maxlen=max(1, policy.n_obs_steps))
     pending: deque[Action] = deque()
-    streamer = MotionStreamer(config.streamer, robot.state().tcp)
-    step_s = 1.0 / config.control_hz
+    max_steps = settings.max_steps if settings.max_steps is not None else env.max_steps
     result = RolloutResult(success=False, steps=0, steps_to_success=None)
     success_at: int | None = None
+    obs = first
     try:
-        with contextlib.ExitStack() as stack:
-            loop = stack.enter_context(ServoLoop(robot, streamer)) if config.servo_thread and not dry_run else None
-            for step in range(config.max_steps):
-                if should_stop is not None and should_stop():
-                    result.error = "stopped by the operator"
-                    break
-                obs = observe(robot, camera)
-                labels = labeler.first(obs) if step == 0 else labeler.next(obs)
-                obs = _with_labels(obs, labels)
-                history.append(obs)
-                while len(history) < history.maxlen:  # pad at the start of an episode
-                    history.appendleft(history[0])
-                if not pending:
-                    t0 = time.perf_counter()
-                    chunk = policy.act(list(history))
-                    result.policy_ms.append(1e3 * (time.perf_counter() - t0))
-                    if not chunk:
-                        raise RobotError("the policy returned an empty chunk")
-                    pending.extend(chunk)
-                action = pending.popleft()
-                if config.gripper_threshold is not None:
-                    action = Action(action.delta_xyz, 1.0 if action.gripper >= config.gripper_threshold else 0.0,
-                                    action.delta_yaw, action.source)
-                if on_step is not None:
-                    on_step(StepRecord(step, obs, action))
-                if loop is not None:
-                    loop.execute(action, step_s)
-                elif not dry_run:
-                    stream_chunk(robot, streamer, [action], step_duration=step_s)
-                result.steps = step + 1
-                if success is not None and success_at is None and success():
-                    success_at = step + 1
-                if success_at is not None and result.steps >= success_at + config.extra_steps:
-                    break
+        for step in range(max_steps):
+            if should_stop is not None and should_stop():
+                result.error = "stopped by the operator"
+                break
+            obs = _with_labels(obs, labeler.first(obs) if step == 0 else labeler.next(obs))
+            history.append(obs)
+            while len(history) < (history.maxlen or 1):  # pad at the start of an episode
+                history.appendleft(history[0])
+            if not pending:
+                t0 = time.perf_counter()
+                chunk = policy.act(list(history))
+                result.policy_ms.append(1e3 * (time.perf_counter() - t0))
+                if not chunk:
+                    raise RobotError("the policy returned an empty chunk")
+                pending.extend(chunk)
+            action = pending.popleft()
+            if settings.gripper_threshold is not None:
+                action = Action(action.delta_xyz, 1.0 if action.gripper >= settings.gripper_threshold else 0.0,
+                                action.delta_yaw, action.source)
+            if on_step is not None:
+                on_step(StepRecord(step, obs, action))
+            obs = env.step(action)
+            result.steps = step + 1
+            if success_at is None and env.success():
+                success_at = step + 1
+            if success_at is not None and result.steps >= success_at + settings.extra_steps:
+                break
     except Exception as exc:  # every fault ends the episode with the arm stopped, the reason kept
         result.error = f"{type(exc).__name__}: {exc}"
         result.fault = exc
-        robot.stop()
-    except BaseException:  # Ctrl-C and friends: stop the arm, then let it propagate
-        robot.stop()
+        env.end_episode(exc)
+    except BaseException as exc:  # Ctrl-C and friends: stop the arm, then let it propagate
+        env.end_episode(exc)
         raise
+    else:
+        env.end_episode(None)
     result.steps_to_success = success_at
-    result.success = success_at is not None and (success is None or success())
+    result.success = success_at is not None and env.success()
     return result

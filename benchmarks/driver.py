@@ -22,7 +22,7 @@ import numpy as np
 
 
 def _mock_process(version: tuple[int, int, int, int], backend: str, conn, seconds: float) -> None:
-    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+    from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 
     ik = None
     if backend == "sim":
@@ -32,7 +32,7 @@ def _mock_process(version: tuple[int, int, int, int], backend: str, conn, second
         env.reset(0)
         arm, ik = env.robot, env.kinematics.ik
     else:
-        from sgdapp.drivers.mock_backend import KinematicArm
+        from sgdapp.drivers.mock_ur.backend import KinematicArm
 
         arm = KinematicArm()
     mock = MockURController(arm, MockConfig(ports=MockPorts.ephemeral(), powered=True, version=version),
@@ -45,7 +45,7 @@ def _mock_process(version: tuple[int, int, int, int], backend: str, conn, second
 
 
 def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -> dict[str, float]:
-    from sgdapp.drivers.ur5e import ControlProgramError, UR5eConfig, UR5eRobot
+    from sgdapp.drivers.ur5e.robot import ControlProgramError, UR5eConfig, UR5eRobot
 
     parent, child = mp.Pipe()
     proc = mp.get_context("spawn").Process(target=_mock_process, args=(version, backend, child, seconds))
@@ -100,12 +100,12 @@ def run_once(version: tuple[int, int, int, int], seconds: float, backend: str) -
 
 def micro(n: int = 5000) -> list[tuple[str, float]]:
     """Per-call CPU time (us) of the pieces of one control cycle, in this process."""
-    from sgdapp.drivers import rtde_protocol as rp
-    from sgdapp.drivers.mock_backend import KinematicArm
-    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+    from sgdapp.drivers.mock_ur.backend import KinematicArm
+    from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
     from sgdapp.drivers.motion import MotionStreamer, StreamerConfig
-    from sgdapp.drivers.rtde_client import STATE_OUTPUTS, ControllerState
-    from sgdapp.drivers.urscript import Registers
+    from sgdapp.drivers.ur5e import rtde_protocol as rp
+    from sgdapp.drivers.ur5e.rtde_client import STATE_OUTPUTS, ControllerState
+    from sgdapp.drivers.ur5e.urscript import Registers
 
     regs = Registers()
     names = (*STATE_OUTPUTS, *regs.output_names())

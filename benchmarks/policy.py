@@ -40,7 +40,7 @@ def _timed(fn, reps: int, warmup: int = 2) -> list[float]:
 def _train_case(size: str, batch: int, points: int, reps: int, threads: int, q) -> None:
     import torch
     from sgdapp.policy.data import Frames, make_samples
-    from sgdapp.policy.diffusion import count_parameters
+    from sgdapp.policy.network.diffusion import count_parameters
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.train import TrainConfig, Trainer
 
@@ -89,8 +89,8 @@ def _cond_dim(cfg) -> int:
 def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     import numpy as np
     import torch
-    from sgdapp.policy.diffusion import SGDModel
     from sgdapp.policy.inference import Policy
+    from sgdapp.policy.network.diffusion import SGDModel
     from sgdapp.policy.normalizer import MinMax, Normalizer
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.sgp import observation_cloud

@@ -29,7 +29,7 @@ def interior(mask: np.ndarray) -> tuple[float, float]:
 
 
 def as_frame(obs, recorded: bool):
-    from sgdapp.policy.segment import Frame
+    from sgdapp.policy.perception.segment import Frame
 
     rgb, depth = obs.rgb, obs.depth
     if recorded:
@@ -47,10 +47,10 @@ def main() -> None:
     ap.add_argument("--frame", type=int, default=50, help="frame at which the tracker's IoU is reported")
     args = ap.parse_args()
 
-    from sgdapp.policy.segment import ClickPoint, label_ious
-    from sgdapp.policy.segment_click import ClickSegmenter, analyse
-    from sgdapp.policy.segment_match import describe, match_objects
-    from sgdapp.policy.track import ReprojectTracker
+    from sgdapp.policy.perception.click import ClickSegmenter, analyse
+    from sgdapp.policy.perception.match import describe, match_objects
+    from sgdapp.policy.perception.segment import ClickPoint, label_ious
+    from sgdapp.policy.perception.tracker import ReprojectTracker
     from sgdapp.sim.env import SimConfig, SimEnv
     from sgdapp.sim.experts import make_expert
 

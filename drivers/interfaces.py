@@ -22,8 +22,23 @@ from typing import Protocol, Self, runtime_checkable
 import numpy as np
 
 
-class RobotError(RuntimeError):
+class SgdappError(Exception):
+    """The root of every error sgdapp raises on purpose; commands catch it and print one line.
+
+    It lives here, at the bottom of the dependency graph, because every wing (`recorder`,
+    `policy`, `sim`, `app`) may import `drivers.interfaces` (numpy only) without breaking the
+    downward import rule; each wing derives its own errors from it.
+    """
+
+
+class RobotError(SgdappError, RuntimeError):
     """A robot refused or failed a command; the arm has been (or must be) stopped."""
+
+
+class ProtectiveStopError(RobotError):
+    """The controller's safety system stopped the arm; `recovery` lists what the operator must do."""
+
+    recovery: tuple[str, ...] = ()
 
 
 class UnreachableTargetError(RobotError):
@@ -126,6 +141,11 @@ class Robot(Protocol):
 
     def stop(self) -> None: ...
 
+    def hold(self) -> None:
+        """Stop servoing and hold still without a halt: streaming is about to pause (file I/O,
+        waiting for the operator). A no-op where nothing watches the stream (the stand-in)."""
+        ...
+
     def close(self) -> None: ...
 
     def __enter__(self) -> Self: ...
@@ -143,3 +163,31 @@ class Camera(Protocol):
     def read(self) -> CameraFrame: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class ProtectiveStopRecovery(Protocol):
+    """A robot that can clear a protective stop itself and restart its control program."""
+
+    def recover_protective_stop(self, timeout: float = 10.0) -> None: ...
+
+
+@runtime_checkable
+class Env(Protocol):
+    """One closed-loop episode at the control rate, the same for every environment: the MuJoCo
+    stand-in, MetaWorld and the real rig. `reset` starts an episode (a seed names a scene where
+    the env has scenes), `step` executes one action and returns the next observation, and
+    `end_episode` is called once when the loop is done with it (after a fault: `fault`)."""
+
+    @property
+    def max_steps(self) -> int:
+        """The time limit, in control steps."""
+        ...
+
+    def reset(self, seed: int) -> Observation: ...
+
+    def step(self, action: Action) -> Observation: ...
+
+    def success(self) -> bool: ...
+
+    def end_episode(self, fault: BaseException | None = None) -> None: ...

@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 import pinocchio as pin
 from sgdapp.drivers.interfaces import UnreachableTargetError
-from sgdapp.drivers.ur5e_model import (
+from sgdapp.drivers.ur5e.model import (
     FINGER_JOINTS,
     FINGERTIP_SITES,
     JOINT_LOWER,

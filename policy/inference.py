@@ -14,8 +14,8 @@ import numpy as np
 import torch
 from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.config import PolicyConfig
-from sgdapp.policy.diffusion import Sampler, SGDModel
 from sgdapp.policy.errors import PolicyError, PolicyInputError
+from sgdapp.policy.network.diffusion import Sampler, SGDModel
 from sgdapp.policy.normalizer import Normalizer
 from sgdapp.policy.onnx_sampler import onnx_sampler
 from sgdapp.policy.sgp import Cloud, observation_cloud

@@ -27,8 +27,8 @@ import warnings
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
-from sgdapp.policy.diffusion import SGDModel
-from sgdapp.policy.unet import TemporalUNet
+from sgdapp.policy.network.diffusion import SGDModel
+from sgdapp.policy.network.unet import TemporalUNet
 from torch import nn
 
 log = logging.getLogger(__name__)

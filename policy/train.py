@@ -21,8 +21,8 @@ from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.augment import augment
 from sgdapp.policy.config import PolicyConfig
 from sgdapp.policy.data import Frames, Samples, fit_normalizer
-from sgdapp.policy.diffusion import SGDModel
 from sgdapp.policy.errors import CheckpointError, PolicyError
+from sgdapp.policy.network.diffusion import SGDModel
 from sgdapp.policy.normalizer import Normalizer
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from sgdapp.app.metaworld_run import ExpertPolicy, rollout
 from sgdapp.app.rollout import observation_arrays
 from sgdapp.app.seeds import eval_seeds
-from sgdapp.sim.metaworld import MetaWorldConfig, MetaWorldEnv
+from sgdapp.sim.metaworld.env import MetaWorldConfig, MetaWorldEnv
 
 
 @dataclass

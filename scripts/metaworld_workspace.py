@@ -9,7 +9,7 @@ at k = 1 and k = 4; the `corner2` cloud split into floor, table top, retaining w
 and robot points along whole scripted-expert episodes (objects are carried, the gripper travels);
 and what fraction of each class (and of each object label) a box keeps: by default the task's
 `sgdapp.sim.metaworld.workspace_crop`, whose evidence this is (the dp3-crop variant of
-`benchmarks/metaworld.py` trains with it).
+`benchmarks/metaworld_tables.py` trains with it).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sgdapp.policy.pointcloud import backproject
-from sgdapp.sim.metaworld import ROBOT_LABEL, TASKS, MetaWorldConfig, MetaWorldEnv, workspace_crop
+from sgdapp.sim.metaworld.env import ROBOT_LABEL, TASKS, MetaWorldConfig, MetaWorldEnv, workspace_crop
 
 TABLE_TOP_TOL = 0.003  # m: |z - top| below this on the table's xy is "table top"
 TABLE_XY = ((-0.7, 0.2), (0.7, 1.0))  # tablelink at y = 0.6, half-size 0.7 x 0.4

@@ -25,7 +25,7 @@ fi
 PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
 
 # Skip the rest when nothing changed since the last successful set-up.
-stamp_src=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+stamp_src=$(cat pyproject.toml setup.py scripts/setup.sh | sha256sum | cut -d' ' -f1)
 if [ -f .setup-stamp ] && [ "$(cat .setup-stamp)" = "$stamp_src" ] && .venv/bin/python -c "import sgdapp.app" 2>/dev/null; then
   exit 0
 fi

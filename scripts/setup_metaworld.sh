@@ -15,7 +15,7 @@ MW_PINS=("mujoco==3.3.0" "metaworld==3.1.1")
 PIP=("$VENV/bin/python" -m pip --disable-pip-version-check -q)
 
 # Skip the rest when nothing changed since the last successful set-up.
-stamp_src=$(cat pyproject.toml scripts/setup_metaworld.sh | sha256sum | cut -d' ' -f1)
+stamp_src=$(cat pyproject.toml setup.py scripts/setup_metaworld.sh | sha256sum | cut -d' ' -f1)
 if [ -f .setup-mw-stamp ] && [ "$(cat .setup-mw-stamp)" = "$stamp_src" ] \
    && "$VENV/bin/python" -c "import metaworld, sgdapp.app" 2>/dev/null; then
   exit 0

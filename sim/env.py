@@ -31,6 +31,10 @@ class SimConfig:
     fovy_deg: float = 50.0
     region_scale: float = 1.0
     camera_offset: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    calibrated: bool = True
+    """False: the camera is moved by `camera_offset` but observations carry its nominal pose, as
+    after a bump nobody re-calibrated, so every back-projected point is displaced; with True they
+    carry the moved camera's true extrinsics."""
     control_hz: float = 10.0
     render: bool = True
     labels: bool = True
@@ -84,15 +88,19 @@ class SimEnv:
 
     @property
     def camera_info(self) -> CameraInfo:
-        return self.config.camera().info()
+        """Intrinsics and the pose observations carry (see `SimConfig.calibrated`)."""
+        cam = self.config.camera()
+        info = cam.info()
+        return info if self.config.calibrated else replace(info, T_base_camera=cam.nominal_pose.copy())
 
     @property
-    def time_limit_steps(self) -> int:
+    def max_steps(self) -> int:
+        """The task's time limit in control steps."""
         return round(self.task.time_limit_s * self.config.control_hz)
 
     @property
     def done(self) -> bool:
-        return self.steps >= self.time_limit_steps
+        return self.steps >= self.max_steps
 
     def robot_state(self) -> RobotState:
         return self.robot.state()
@@ -149,6 +157,11 @@ class SimEnv:
 
     def success(self) -> bool:
         return self.task.success(self.model, self.data)
+
+    def end_episode(self, fault: BaseException | None = None) -> None:
+        """The loop is done with this episode; after a fault the arm is stopped where it is."""
+        if fault is not None:
+            self.robot.stop()
 
     def object_pos(self) -> np.ndarray:
         return self.task.object_pos(self.model, self.data)

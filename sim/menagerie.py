@@ -22,7 +22,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from sgdapp.drivers.ur5e_model import ARM_BODIES, ARM_JOINTS, BASE_BODY, robot_mjcf
+from sgdapp.drivers.ur5e.model import ARM_BODIES, ARM_JOINTS, BASE_BODY, robot_mjcf
 
 log = logging.getLogger(__name__)
 ENV_VAR = "SGDAPP_MENAGERIE"

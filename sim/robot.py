@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 from sgdapp.drivers.interfaces import CameraFrame, CameraInfo, RobotError, RobotState
 from sgdapp.drivers.kinematics import UR5eKinematics
-from sgdapp.drivers.ur5e_model import (
+from sgdapp.drivers.ur5e.model import (
     ARM_JOINTS,
     FINGER_JOINTS,
     FINGER_TRAVEL,
@@ -185,6 +185,9 @@ class SimRobot:
         self._stopped = True
         self._q_goal = self.data.qpos[self.ids.qpos].copy()
         self._q_cmd = self._q_goal.copy()
+
+    def hold(self) -> None:
+        """Nothing watches the stand-in's stream: holding still needs no command."""
 
     # --- time -----------------------------------------------------------------------
     def step_physics(self) -> None:

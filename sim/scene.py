@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from sgdapp.drivers.ur5e_model import add_ur5e
+from sgdapp.drivers.ur5e.model import add_ur5e
 from sgdapp.sim.camera import CameraConfig, mujoco_camera_pose
 from sgdapp.sim.menagerie import attach_visuals, menagerie_root
 

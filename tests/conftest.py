@@ -20,7 +20,7 @@ import pytest
 def start_mock_ur():
     """Start `sgdapp mock-ur` in its own process on a random port offset: `start(cwd, *args)` returns
     its ports (a MockPorts); every process started is stopped at the end of the test."""
-    from sgdapp.drivers.mock_ur import MockPorts
+    from sgdapp.drivers.mock_ur.controller import MockPorts
 
     procs: list[subprocess.Popen] = []
 

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 from sgdapp.app.cell import CellError, default_cell, load_cell
-from sgdapp.app.hardware import HardwareError, RigSource, RigSpec, build_rig, home_pose
+from sgdapp.app.hardware import HardwareError, RigSpec, build_rig, home_pose
+from sgdapp.app.rig_env import RigEnv
 from sgdapp.drivers.kinematics import UR5eKinematics
 from sgdapp.sim.robot import HOME_Q
 from sgdapp.sim.workspace import TABLE_WORKSPACE
@@ -66,7 +67,7 @@ def test_the_rig_streams_inside_the_cells_box_and_goes_to_its_home(tmp_path):
     path = write(tmp_path, {"home_q": OTHER_HOME, "workspace": BOX})
     rig = build_rig(RigSpec(task="pick-place", width=64, height=48, realtime=False, cell=path))
     try:
-        source = RigSource(rig)
+        source = RigEnv(rig)
         assert source.streamer.config.box.lo == tuple(BOX["min"]) and source.streamer.config.box.hi == tuple(BOX["max"])
         np.testing.assert_allclose(home_pose(rig), UR5eKinematics().fk(np.array(OTHER_HOME)), atol=1e-12)
         source.go_home()  # the real-arm reset path, here on the stand-in's arm

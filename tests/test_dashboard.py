@@ -7,9 +7,9 @@ import subprocess
 import sys
 
 import pytest
-from sgdapp.drivers.dashboard import DashboardClient, DashboardConfig, DashboardError
-from sgdapp.drivers.mock_backend import KinematicArm
-from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.backend import KinematicArm
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.ur5e.dashboard import DashboardClient, DashboardConfig, DashboardError
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from sgdapp.app.cli import main
-from sgdapp.app.hardware import RigSource, RigSpec, build_rig
+from sgdapp.app.hardware import RigSpec, build_rig
+from sgdapp.app.rig_env import RigEnv
 from sgdapp.drivers.kinematics import JOINT_LOWER, JOINT_UPPER
 from sgdapp.drivers.motion import stream_joint_move
 from sgdapp.recorder.dataset import Dataset
@@ -60,7 +61,7 @@ def test_go_home_from_random_start_poses(tmp_path, start_mock_ur):
     ports = start_mock_ur(tmp_path, "--backend", "kinematic")
     rig = build_rig(RigSpec(robot="ur5e", camera="sim", task="pick-place", width=W, height=H, ports=ports))
     try:
-        source = RigSource(rig)
+        source = RigEnv(rig)
         home = np.asarray(rig.cell_config.home_q)
         rng = np.random.default_rng(7)
         lo, hi = np.asarray(JOINT_LOWER), np.asarray(JOINT_UPPER)
@@ -80,13 +81,13 @@ def test_a_refused_way_home_is_one_line_not_a_traceback(tmp_path, start_mock_ur,
                                                         monkeypatch):
     """Whatever the driver refuses on the way home (here: the first joint target) ends the command
     with one line naming the refusal, the arm stopped, and no traceback."""
-    from sgdapp.app import hardware
+    from sgdapp.app import rig_env
     from sgdapp.drivers.interfaces import RobotError
 
     def refused(robot, q_goal, **kw):
         raise RobotError("joint target 1.300 rad from the arm (limit 0.25 rad): stream intermediate targets")
 
-    monkeypatch.setattr(hardware, "stream_joint_move", refused)
+    monkeypatch.setattr(rig_env, "stream_joint_move", refused)
     ports = start_mock_ur(tmp_path, "--backend", "kinematic")
     rc = main(["deploy", "--ckpt", str(tiny_checkpoint), "--robot", "ur5e", "--host", "127.0.0.1",
                "--port-offset", str(ports.rtde - 30004), "--camera", "sim", "--mask", "click",

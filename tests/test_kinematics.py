@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from sgdapp.drivers.interfaces import UnreachableTargetError
 from sgdapp.drivers.kinematics import UR5eKinematics, closing_axis_yaw, tool_down_pose
-from sgdapp.drivers.ur5e_model import (
+from sgdapp.drivers.ur5e.model import (
     DH_A,
     DH_ALPHA,
     DH_D,

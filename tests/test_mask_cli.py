@@ -10,7 +10,7 @@ from sgdapp.app.commands.mask import parse_episodes, parse_points
 from sgdapp.app.errors import CliError
 from sgdapp.app.masking import EpisodeFrames, MaskOptions, MaskSession
 from sgdapp.app.recording import RecordConfig, record_sim
-from sgdapp.policy.segment import ClickPoint, label_ious
+from sgdapp.policy.perception.segment import ClickPoint, label_ious
 from sgdapp.recorder.dataset import Dataset
 from sgdapp.recorder.reader import EpisodeReader
 

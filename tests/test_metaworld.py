@@ -15,7 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sgdapp.drivers.interfaces import Action
 from sgdapp.policy.pointcloud import backproject
-from sgdapp.sim.metaworld import (
+from sgdapp.sim.metaworld.env import (
     ROBOT_LABEL,
     TASKS,
     MetaWorldConfig,
@@ -121,7 +121,7 @@ def test_seeding_is_deterministic(push):
 @pytest.mark.parametrize("task", ["pick-place-wall", "stick-pull", "sweep-into", "shelf-place", "coffee-pull"])
 def test_fixed_bodies_are_the_ones_that_never_move(task):
     """TaskSpec.fixed is what the simulator does: those bodies stay put between scenes, the rest move."""
-    from sgdapp.sim.metaworld import TASKS
+    from sgdapp.sim.metaworld.env import TASKS
 
     env = MetaWorldEnv(task)
     try:
@@ -287,7 +287,7 @@ def table_top_and_floor(env: MetaWorldEnv) -> tuple[float, float]:
 
 @pytest.mark.parametrize("task", ["push", "pick-place"])
 def test_the_workspace_crop_keeps_objects_goal_and_hand_and_drops_floor_and_table(task):
-    from sgdapp.sim.metaworld import TASK_CROPS, WORKSPACE_CROP, workspace_crop
+    from sgdapp.sim.metaworld.env import TASK_CROPS, WORKSPACE_CROP, workspace_crop
 
     box = workspace_crop(task)
     assert box == WORKSPACE_CROP and task not in TASK_CROPS
@@ -319,7 +319,7 @@ def test_the_workspace_crop_keeps_objects_goal_and_hand_and_drops_floor_and_tabl
 
 
 def test_the_workspace_crop_follows_the_carried_object_and_the_hand():
-    from sgdapp.sim.metaworld import workspace_crop
+    from sgdapp.sim.metaworld.env import workspace_crop
 
     env = MetaWorldEnv("pick-place")
     try:
@@ -344,7 +344,7 @@ def test_the_workspace_crop_follows_the_carried_object_and_the_hand():
 
 
 def test_the_table_with_a_hole_keeps_the_goal_marker_below_its_top():
-    from sgdapp.sim.metaworld import workspace_crop
+    from sgdapp.sim.metaworld.env import workspace_crop
 
     env = MetaWorldEnv("hand-insert")
     try:
@@ -399,7 +399,7 @@ def test_the_failure_diagnostics_measure_the_policy_against_the_expert(push, mon
 
 @pytest.fixture
 def bench(monkeypatch):
-    """benchmarks/metaworld.py under another name (its own would shadow the metaworld package)."""
+    """benchmarks/metaworld_tables.py under another name (its own would shadow the metaworld package)."""
     import importlib.util
 
     root = Path(__file__).resolve().parents[1]
@@ -416,7 +416,7 @@ def bench(monkeypatch):
 
 def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     from sgdapp.app.arg_types import crop_box
-    from sgdapp.sim.metaworld import workspace_crop
+    from sgdapp.sim.metaworld.env import workspace_crop
 
     keys = {c.key for c in bench.plan(["main", "region", "camera"], ["push", "hand-insert"], [0], [4.0])}
     assert {"main/push_dp3-crop_s0_k=1", "main/hand-insert_dp3-crop_s0_k=1", "region/push_dp3-crop_s0_k=4"} <= keys
@@ -442,7 +442,7 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     assert not any("_expert_" in k for k in keys if not k.startswith("main/"))
     assert not any("fixed-bg" in k for k in main_keys if "/push_" in k)
     # the stand-in's own dp3-crop keeps its box
-    stand_in = sys.modules["paper_tables"]  # the module benchmarks/metaworld.py reuses
+    stand_in = sys.modules["paper_tables"]  # the module benchmarks/metaworld_tables.py reuses
     assert stand_in.train_preset_and_flags("dp3-crop", "push")[1] == ("--crop=0.22,-0.42,0.001,0.75,0.42,0.45",)
     row = {"task": "push", "preset": "dp3-crop", "setting": "k=1", "seeds": [0], "episodes_per_seed": 20,
            "successes": [5], "mean_success": 0.25, "per_seed": [0.25], "ci95_per_seed": [[0.1, 0.5]],

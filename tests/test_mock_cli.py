@@ -12,10 +12,10 @@ import time
 import numpy as np
 import pytest
 from sgdapp.app.cli import main
-from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox
-from sgdapp.drivers.ur5e import UR5eConfig, UR5eRobot
-from sgdapp.drivers.urscript import ProgramConfig
+from sgdapp.drivers.ur5e.robot import UR5eConfig, UR5eRobot
+from sgdapp.drivers.ur5e.urscript import ProgramConfig
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -10,10 +10,10 @@ import time
 
 import numpy as np
 import pytest
-from sgdapp.drivers import rtde_protocol as rp
-from sgdapp.drivers.mock_backend import KinematicArm
-from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
-from sgdapp.drivers.rtde_client import RTDEClient, RTDEConfig, RTDEConnectionError, RTDEError
+from sgdapp.drivers.mock_ur.backend import KinematicArm
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.ur5e import rtde_protocol as rp
+from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig, RTDEConnectionError, RTDEError
 
 pytestmark = pytest.mark.timeout(60)
 

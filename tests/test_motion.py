@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from sgdapp.drivers.interfaces import Action, RobotError
-from sgdapp.drivers.mock_backend import KinematicArm
+from sgdapp.drivers.mock_ur.backend import KinematicArm
 from sgdapp.drivers.motion import (
     MotionLimits,
     MotionStreamer,

@@ -7,9 +7,9 @@ import pytest
 import torch
 from sgdapp.policy.config import FORMAT_VERSION, ConfigError, ModelConfig, PolicyConfig
 from sgdapp.policy.data import build_frames, fit_normalizer, make_samples
-from sgdapp.policy.diffusion import SGDModel
 from sgdapp.policy.errors import CheckpointError, EmptyCloudError, PolicyInputError
 from sgdapp.policy.inference import Policy
+from sgdapp.policy.network.diffusion import SGDModel
 from sgdapp.policy.normalizer import MinMax
 from sgdapp.policy.presets import METHOD_PRESETS, SIZES, make_config
 from sgdapp.policy.synthetic import reach_episode

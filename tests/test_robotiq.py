@@ -6,8 +6,8 @@ import socket
 import time
 
 import pytest
-from sgdapp.drivers.mock_backend import KinematicArm, KinematicArmConfig
-from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.backend import KinematicArm, KinematicArmConfig
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 from sgdapp.drivers.robotiq import GripperError, ObjectStatus, RobotiqConfig, RobotiqGripper, from_byte, to_byte
 
 pytestmark = pytest.mark.timeout(30)

@@ -10,10 +10,10 @@ import threading
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sgdapp.drivers import rtde_protocol as rp
-from sgdapp.drivers.mock_backend import KinematicArm
-from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
-from sgdapp.drivers.rtde_client import RTDEClient, RTDEConfig, RTDEError
+from sgdapp.drivers.mock_ur.backend import KinematicArm
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.ur5e import rtde_protocol as rp
+from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig, RTDEError
 
 pytestmark = pytest.mark.timeout(60)
 

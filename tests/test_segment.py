@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from sgdapp.policy.segment import (
+from sgdapp.policy.perception.segment import (
     ClickPoint,
     Frame,
     OracleSegmenter,

@@ -4,8 +4,8 @@
 import cv2
 import numpy as np
 import pytest
-from sgdapp.policy.segment import ClickPoint, Frame, Segmenter, SegmentError, iou, label_ious
-from sgdapp.policy.segment_click import ClickSegmenter
+from sgdapp.policy.perception.click import ClickSegmenter
+from sgdapp.policy.perception.segment import ClickPoint, Frame, Segmenter, SegmentError, iou, label_ious
 from sgdapp.sim.env import SimConfig, SimEnv
 from sgdapp.sim.tasks import TASKS
 
@@ -93,7 +93,7 @@ def test_frame_without_depth_is_refused(scenes):
 
 def test_stale_calibration_falls_back_to_the_fitted_table(scenes):
     """A bumped camera: the pose says the table is 4 cm off and tilted 4.6 degrees; RANSAC finds it."""
-    from sgdapp.policy.segment_click import analyse
+    from sgdapp.policy.perception.click import analyse
 
     c, s = np.cos(0.08), np.sin(0.08)
     tilt = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])

@@ -2,9 +2,9 @@
 
 import cv2
 import numpy as np
-from sgdapp.policy.segment import ClickPoint, Frame, label_ious
-from sgdapp.policy.segment_click import ClickSegmenter
-from sgdapp.policy.segment_match import describe, match_objects
+from sgdapp.policy.perception.click import ClickSegmenter
+from sgdapp.policy.perception.match import describe, match_objects
+from sgdapp.policy.perception.segment import ClickPoint, Frame, label_ious
 from sgdapp.sim.env import SimConfig, SimEnv
 
 

@@ -9,12 +9,12 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
-from sgdapp.policy.segment import ClickPoint, Frame, Segmenter, SegmentError
+from sgdapp.policy.perception.segment import ClickPoint, Frame, Segmenter, SegmentError
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("segment_anything") is None,
                                 reason="segment-anything is not installed (optional extra: pip install 'sgdapp[sam]')")
 
-from sgdapp.policy.segment_sam import (  # noqa: E402
+from sgdapp.policy.perception.sam import (  # noqa: E402
     SamSegmenter,
     SamSpec,
     build_sam,
@@ -105,7 +105,7 @@ def test_clicks_outside_are_refused(tiny_sam):
 
 def test_mobile_sam_wiring(tmp_path):
     """MobileSAM's TinyViT needs `mobile_sam` and timm (which imports torchvision): skip when absent."""
-    from sgdapp.policy.segment_sam import build_mobile_sam
+    from sgdapp.policy.perception.sam import build_mobile_sam
 
     try:
         model = build_mobile_sam()

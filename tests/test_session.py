@@ -12,14 +12,14 @@ import time
 
 import numpy as np
 import pytest
+from sgdapp.app.deploy_session import DeployOptions, DeploySession
 from sgdapp.app.hardware import RigSpec, build_rig
 from sgdapp.app.masking import MaskOptions, MaskSession
+from sgdapp.app.record_session import RecordSession
 from sgdapp.app.tui.app import SgdApp
 from sgdapp.app.tui.deploy_screen import DeployScreen
-from sgdapp.app.tui.deploy_session import DeployOptions, DeploySession
 from sgdapp.app.tui.mask_screen import ClickableImage, MaskScreen
 from sgdapp.app.tui.record_screen import RecordScreen
-from sgdapp.app.tui.record_session import RecordSession
 from sgdapp.app.tui.train_screen import TrainerJob, TrainScreen, dataset_trainer
 from sgdapp.recorder.dataset import Dataset
 from sgdapp.recorder.reader import EpisodeReader

@@ -71,7 +71,7 @@ def test_success_false_at_start_true_at_expert_end(task):
         assert not env.success()
         result = run_expert_episode(env, seed)
         assert result.success and env.success(), f"{task} seed {seed}"
-        assert result.steps < env.time_limit_steps
+        assert result.steps < env.max_steps
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)

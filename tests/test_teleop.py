@@ -99,14 +99,15 @@ def test_spacemouse_ignores_non_finite_and_clips_overrange():
 
 def test_spacemouse_drives_the_arm_through_the_record_loop(tmp_path):
     """The fake SpaceMouse moves the stand-in's TCP through the motion streamer."""
-    from sgdapp.app.hardware import RigSource, RigSpec, build_rig
+    from sgdapp.app.hardware import RigSpec, build_rig
+    from sgdapp.app.rig_env import RigEnv
 
     rig = build_rig(RigSpec(width=32, height=24, realtime=False))
     try:
         cfg = TeleopConfig(spacemouse_speed=0.1)
         op = TeleopOperator(cfg)
         op.sources.append(SpaceMouseTeleop(FakeMouse([State(0, 1.0, 0, 0, 0, 0, [])] * 10), cfg, dt=0.1))
-        src = RigSource(rig)
+        src = RigEnv(rig)
         obs = src.reset(0)
         y0 = obs.tcp[1, 3]
         for _ in range(14):

@@ -3,9 +3,9 @@
 import cv2
 import numpy as np
 import pytest
-from sgdapp.policy.segment import ClickPoint, Frame, SegmentError, Tracker, label_ious
-from sgdapp.policy.segment_click import ClickSegmenter
-from sgdapp.policy.track import OracleTracker, ReprojectTracker
+from sgdapp.policy.perception.click import ClickSegmenter
+from sgdapp.policy.perception.segment import ClickPoint, Frame, SegmentError, Tracker, label_ious
+from sgdapp.policy.perception.tracker import OracleTracker, ReprojectTracker
 from sgdapp.sim.env import SimConfig, SimEnv
 from sgdapp.sim.experts import make_expert
 

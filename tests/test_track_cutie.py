@@ -9,8 +9,8 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
-from sgdapp.policy.segment import Frame, SegmentError, Tracker
-from sgdapp.policy.track_cutie import size_of
+from sgdapp.policy.perception.cutie import size_of
+from sgdapp.policy.perception.segment import Frame, SegmentError, Tracker
 
 HAVE_CUTIE = all(importlib.util.find_spec(m) is not None for m in ("cutie", "omegaconf"))
 needs_cutie = pytest.mark.skipif(not HAVE_CUTIE, reason="rf-cutie/omegaconf not installed "
@@ -18,7 +18,7 @@ needs_cutie = pytest.mark.skipif(not HAVE_CUTIE, reason="rf-cutie/omegaconf not 
 
 
 def test_a_checkpoint_of_another_model_is_refused(tmp_path):
-    from sgdapp.policy.track_cutie import CutieTracker
+    from sgdapp.policy.perception.cutie import CutieTracker
 
     path = tmp_path / "linear.pt"
     torch.save(torch.nn.Linear(3, 4).state_dict(), path)
@@ -45,7 +45,7 @@ def _frames():
 @needs_cutie
 def test_round_trip_and_tracking(tmp_path):
     from safetensors.torch import save_file
-    from sgdapp.policy.track_cutie import CutieTracker, build_cutie
+    from sgdapp.policy.perception.cutie import CutieTracker, build_cutie
 
     torch.manual_seed(0)
     net, conf = build_cutie("small")
@@ -72,7 +72,7 @@ def test_round_trip_and_tracking(tmp_path):
 
 @needs_cutie
 def test_truncated_checkpoint_does_not_fit(tmp_path):
-    from sgdapp.policy.track_cutie import CutieTracker, build_cutie
+    from sgdapp.policy.perception.cutie import CutieTracker, build_cutie
 
     net, _ = build_cutie("small")
     sd = dict(net.state_dict())

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from sgdapp.app.cli import main as cli
+from sgdapp.app.deploy_session import DeployOptions, DeploySession
 from sgdapp.app.hardware import RigSpec, build_rig
 from sgdapp.app.tui.app import SgdApp
 from sgdapp.app.tui.deploy_screen import DeployScreen
-from sgdapp.app.tui.deploy_session import DeployOptions, DeploySession
 from sgdapp.app.tui.mask_screen import ClickableImage
 from sgdapp.drivers.interfaces import Action
 from sgdapp.recorder.dataset import Dataset
@@ -147,8 +147,8 @@ def test_headless_click_needs_points(tmp_path, capsys):
 
 async def test_protective_stop_shows_recovery_steps_and_r_recovers(tmp_path):
     """Real-arm path: UR5e driver against an in-process mock controller backed by the stand-in."""
-    pytest.importorskip("sgdapp.drivers.ur5e")
-    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+    pytest.importorskip("sgdapp.drivers.ur5e.robot")
+    from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
     from sgdapp.sim.env import SimConfig, SimEnv
 
     env = SimEnv("pick-place", SimConfig(render=False))

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 from sgdapp.app.hardware import RigSpec, build_rig
+from sgdapp.app.record_session import RecordSession, ResumeMismatchError
 from sgdapp.app.tui.app import SgdApp
 from sgdapp.app.tui.record_screen import RecordScreen
-from sgdapp.app.tui.record_session import RecordSession, ResumeMismatchError
 from sgdapp.recorder.dataset import Dataset
 from sgdapp.recorder.reader import EpisodeReader
 from test_tui_support import fast_keys, wait_for  # noqa: F401  (fast_keys: autouse fixture)
@@ -168,10 +168,10 @@ def test_stop_is_fast_in_wall_time(tmp_path):
     """halt() from another thread stops the arm before the next 2 ms cycle even mid-step."""
     rig = build_rig(RigSpec(**SMALL))
     try:
-        from sgdapp.app.hardware import RigSource
+        from sgdapp.app.rig_env import RigEnv
         from sgdapp.drivers.interfaces import Action
 
-        src = RigSource(rig)
+        src = RigEnv(rig)
         src.reset(0)
         src.halt()
         src.step(Action(np.array([0.05, 0, 0]), 0.0))

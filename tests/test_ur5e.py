@@ -12,12 +12,12 @@ import time
 import numpy as np
 import pytest
 from sgdapp.drivers.interfaces import Robot, RobotError, UnreachableTargetError
-from sgdapp.drivers.mock_backend import KinematicArm, KinematicArmConfig
-from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.backend import KinematicArm, KinematicArmConfig
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig
-from sgdapp.drivers.rtde_client import RTDEConnectionError, RTDEError
-from sgdapp.drivers.ur5e import ControlProgramError, ProtectiveStopError, UR5eConfig, UR5eRobot
-from sgdapp.drivers.urscript import ProgramConfig, ProgramState
+from sgdapp.drivers.ur5e.robot import ControlProgramError, ProtectiveStopError, UR5eConfig, UR5eRobot
+from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError, RTDEError
+from sgdapp.drivers.ur5e.urscript import ProgramConfig, ProgramState
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -87,8 +87,8 @@ def test_cartesian_trajectory_followed(mock: MockURController) -> None:
 
 WATCHDOG_CLIENT = r"""
 import sys, numpy as np
-from sgdapp.drivers.ur5e import ControlProgramError, UR5eConfig, UR5eRobot
-from sgdapp.drivers.mock_ur import MockPorts
+from sgdapp.drivers.ur5e.robot import ControlProgramError, UR5eConfig, UR5eRobot
+from sgdapp.drivers.mock_ur.controller import MockPorts
 ports = MockPorts(*map(int, sys.argv[1:7]))
 robot = UR5eRobot(UR5eConfig.for_ports(ports, power_on=True, use_gripper=False))
 q0 = robot.state().q.copy()

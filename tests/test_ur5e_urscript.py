@@ -6,8 +6,8 @@ import math
 import re
 
 import pytest
-from sgdapp.drivers import urscript
-from sgdapp.drivers.urscript import ProgramConfig, Registers
+from sgdapp.drivers.ur5e import urscript
+from sgdapp.drivers.ur5e.urscript import ProgramConfig, Registers
 
 
 def test_render_parse_round_trip() -> None:

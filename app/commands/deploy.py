@@ -68,9 +68,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         check_task(args.ckpt, args.task, args.any_task)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from sgdapp.app.deploy_session import DeployOptions, DeploySession
     from sgdapp.app.hardware import RigSpec, build_rig_or_exit
     from sgdapp.app.rollout import load_policy
-    from sgdapp.app.tui.deploy_session import DeployOptions, DeploySession
     from sgdapp.policy.errors import PolicyError
 
     points = []

@@ -40,7 +40,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     ensure_gl_backend()
     try:
-        from sgdapp.app.evaluation import EvalSettings, evaluate, save_report
+        from sgdapp.app.evaluation import EvalSettings, evaluate, save_report, standin_env
         from sgdapp.app.rollout import load_policy
         from sgdapp.sim.tasks import TASKS
     except (ImportError, RuntimeError) as exc:
@@ -75,8 +75,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
             state = "success" if rep.success else ("FAIL: " + rep.error if rep.error else "fail")
             print(f"seed {rep.seed}: {state} ({rep.steps} steps)", flush=True)
 
-    report = evaluate(policy, settings,
-                      checkpoint=str(args.ckpt), on_episode=progress, **hooks)
+    env = standin_env(settings)
+    try:
+        report = evaluate(env, policy, settings, checkpoint=str(args.ckpt), n_objects=len(TASKS[args.task].objects),
+                          on_episode=progress, **hooks)
+    finally:
+        env.close()
     if args.out is not None:
         save_report(report, args.out)
     if args.json:

@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def parse_points(items: list[str]):
     """`x,y[,K]` strings to ClickPoints (see the module docstring for K)."""
-    from sgdapp.policy.segment import ClickPoint
+    from sgdapp.policy.perception.segment import ClickPoint
 
     out: list[ClickPoint] = []
     next_obj = 1

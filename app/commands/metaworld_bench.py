@@ -53,7 +53,7 @@ def _imports():
     except ImportError:
         raise CliError(INSTALL_HINT) from None
     from sgdapp.app import metaworld_run
-    from sgdapp.sim import metaworld as mw
+    from sgdapp.sim.metaworld import env as mw
 
     return metaworld_run, mw
 

@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _backend(args: argparse.Namespace):
     if args.backend == "kinematic":
-        from sgdapp.drivers.mock_backend import KinematicArm
+        from sgdapp.drivers.mock_ur.backend import KinematicArm
 
         return KinematicArm(), None
     try:
@@ -47,7 +47,7 @@ def _backend(args: argparse.Namespace):
 
 
 def cmd_mock_ur(args: argparse.Namespace) -> int:
-    from sgdapp.drivers.mock_ur import MockConfig, MockPorts, MockURController
+    from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 
     try:
         addr = ipaddress.ip_address(args.host)

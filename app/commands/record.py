@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--note", default="", help="operator note stored with each episode")
     p.add_argument("--progress", action="store_true", help="print one line per recorded frame to stderr")
     p.add_argument("--json", action="store_true", help="print the recorded index entries as JSON")
-    from sgdapp.app.tui import record_cli
+    from sgdapp.app import record_cli
 
     record_cli.add_args(p)  # the interactive recorder's flags (--host, --camera, ...)
     p.set_defaults(func=run)
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if args.width < 16 or args.height < 16:
         raise CliError("--width and --height must be at least 16")
     if not args.headless or args.robot != "sim":
-        from sgdapp.app.tui import record_cli
+        from sgdapp.app import record_cli
 
         return record_cli.run(args)  # the interactive recorder (record screen)
     if args.teleop != "expert":

@@ -112,8 +112,8 @@ def run(args: argparse.Namespace) -> int:
     from sgdapp.app.training import crop_text, prepare_frames, usable_entries
     from sgdapp.policy.config import ConfigError
     from sgdapp.policy.data import make_samples
-    from sgdapp.policy.diffusion import count_parameters
     from sgdapp.policy.errors import PolicyError
+    from sgdapp.policy.network.diffusion import count_parameters
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.train import Progress, TrainConfig, Trainer
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 from typing import ClassVar
 
 import numpy as np
+from sgdapp.app.deploy_session import DeploySession, DeploySnapshot
 from sgdapp.app.tui.app import ModeScreen, SgdApp
-from sgdapp.app.tui.deploy_session import DeploySession, DeploySnapshot
 from sgdapp.app.tui.image import ImageView, depth_to_rgb, overlay_labels
 from sgdapp.app.tui.mask_screen import ClickableImage
-from sgdapp.policy.segment import ClickPoint
+from sgdapp.policy.perception.segment import ClickPoint
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal

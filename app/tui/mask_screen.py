@@ -17,7 +17,7 @@ import numpy as np
 from sgdapp.app.masking import EpisodeMaskResult, MaskingError, MaskSession, describe_result
 from sgdapp.app.tui.app import ModeScreen, SgdApp
 from sgdapp.app.tui.image import ImageView, overlay_labels
-from sgdapp.policy.segment import ClickPoint
+from sgdapp.policy.perception.segment import ClickPoint
 from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding

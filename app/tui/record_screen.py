@@ -11,10 +11,10 @@ from __future__ import annotations
 from typing import ClassVar
 
 import numpy as np
+from sgdapp.app.record_session import RecordSession, Snapshot
 from sgdapp.app.teleop import JOG_KEYS
 from sgdapp.app.tui.app import ModeScreen
 from sgdapp.app.tui.image import ImageView, depth_to_rgb
-from sgdapp.app.tui.record_session import RecordSession, Snapshot
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal

@@ -19,13 +19,14 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from sgdapp.drivers import urscript
-from sgdapp.drivers.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, DashboardConfig
+from sgdapp.drivers import interfaces
 from sgdapp.drivers.interfaces import RobotError, RobotState, UnreachableTargetError
 from sgdapp.drivers.robotiq import RobotiqConfig, RobotiqGripper
-from sgdapp.drivers.rtde_client import ControllerState, RTDEClient, RTDEConfig
 from sgdapp.drivers.transforms import matrix_to_pose, matrix_to_rotvec, pose_to_matrix
-from sgdapp.drivers.urscript import Mode, ProgramConfig, ProgramState
+from sgdapp.drivers.ur5e import urscript
+from sgdapp.drivers.ur5e.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, DashboardConfig
+from sgdapp.drivers.ur5e.rtde_client import ControllerState, RTDEClient, RTDEConfig
+from sgdapp.drivers.ur5e.urscript import Mode, ProgramConfig, ProgramState
 
 log = logging.getLogger(__name__)
 
@@ -33,10 +34,10 @@ ROBOT_MODE_RUNNING, ROBOT_MODE_IDLE, ROBOT_MODE_POWER_OFF = 7, 5, 3
 RUNTIME_PLAYING = 2
 
 
-class ProtectiveStopError(RobotError):
+class ProtectiveStopError(interfaces.ProtectiveStopError):
     """The controller's safety system stopped the arm; see `recovery` for what to do."""
 
-    recovery = PROTECTIVE_STOP_RECOVERY
+    recovery = tuple(PROTECTIVE_STOP_RECOVERY)
 
 
 class ControlProgramError(RobotError):

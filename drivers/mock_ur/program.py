@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from sgdapp.drivers.interfaces import UnreachableTargetError
-from sgdapp.drivers.urscript import Mode, ProgramConfig, ProgramState
+from sgdapp.drivers.ur5e.urscript import Mode, ProgramConfig, ProgramState
 
 
 @dataclass

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from sgdapp.policy.segment import (
+from sgdapp.policy.perception.segment import (
     ClickPoint,
     Frame,
     PlaneConfig,

@@ -11,8 +11,8 @@ from collections.abc import Callable
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from sgdapp.policy.config import PolicyConfig
-from sgdapp.policy.encoder import HEncoder, PointEncoder
-from sgdapp.policy.unet import TemporalUNet
+from sgdapp.policy.network.encoder import HEncoder, PointEncoder
+from sgdapp.policy.network.unet import TemporalUNet
 from torch import nn
 
 Sampler = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

@@ -9,8 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from sgdapp.drivers import ur5e_dh
 from sgdapp.drivers.interfaces import RobotState, UnreachableTargetError
+from sgdapp.drivers.ur5e import dh as ur5e_dh
 
 HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 

@@ -38,10 +38,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("the interactive recorder needs a terminal (stdin/stdout are not a TTY); "
                        "for scripts pass --headless (with --teleop expert)")
     from sgdapp.app.hardware import RigSpec, build_rig_or_exit
+    from sgdapp.app.record_session import RecordSession
     from sgdapp.app.teleop import PySpaceMouseSource, SpaceMouseTeleop, TeleopOperator
     from sgdapp.app.tui.app import SgdApp
     from sgdapp.app.tui.record_screen import RecordScreen
-    from sgdapp.app.tui.record_session import RecordSession
     from sgdapp.recorder.dataset import DatasetError
     from sgdapp.recorder.writer import WriterConfig
 

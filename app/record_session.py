@@ -18,10 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sgdapp.app.hardware import Rig, RigSource
+from sgdapp.app.hardware import Rig
 from sgdapp.app.recording import record_episode
+from sgdapp.app.rig_env import RigEnv
 from sgdapp.app.teleop import TeleopOperator
-from sgdapp.drivers.interfaces import Observation
+from sgdapp.drivers.interfaces import Action, CameraInfo, Observation
 from sgdapp.recorder.dataset import Dataset, DatasetError, EpisodeEntry
 from sgdapp.recorder.reader import EpisodeError, EpisodeReader
 from sgdapp.recorder.writer import EpisodeInfo, WriterConfig
@@ -89,13 +90,13 @@ class Snapshot:
 
 
 class _EpisodeSource:
-    """The rig source with a user 'stop' folded into `done`, so record_episode ends cleanly."""
+    """The rig env with a user 'stop' folded into `done`, so record_episode ends cleanly."""
 
-    def __init__(self, inner: RigSource, stop: threading.Event) -> None:
+    def __init__(self, inner: RigEnv, stop: threading.Event) -> None:
         self.inner, self.stop = inner, stop
 
     @property
-    def camera_info(self):
+    def camera_info(self) -> CameraInfo:
         return self.inner.camera_info
 
     @property
@@ -108,8 +109,8 @@ class _EpisodeSource:
     def reset(self, seed: int) -> Observation:
         return self.inner.reset(seed)
 
-    def step(self, action):
-        return self.inner.step(action)
+    def step(self, action: Action) -> Observation:
+        return self.inner.teleop_step(action)
 
     def success(self) -> bool:
         return self.inner.success()
@@ -131,7 +132,7 @@ class RecordSession:
         self.extra_steps = extra_steps
         self.note = note
         self.idle_period = 1.0 / idle_hz
-        self.source = RigSource(rig, max_steps=max_steps)
+        self.source = RigEnv(rig, max_steps=max_steps)
         self.ds = Dataset.create(dataset)
         existing = check_resume(self.ds, task, rig.kind, self.source.camera_info)
         seeds = [e.seed for e in self.ds.entries if e.seed is not None]

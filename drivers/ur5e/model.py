@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from sgdapp.drivers.ur5e_dh import ALPHA as DH_ALPHA
-from sgdapp.drivers.ur5e_dh import A as DH_A
-from sgdapp.drivers.ur5e_dh import D as DH_D
+from sgdapp.drivers.ur5e.dh import ALPHA as DH_ALPHA
+from sgdapp.drivers.ur5e.dh import A as DH_A
+from sgdapp.drivers.ur5e.dh import D as DH_D
 
 # The UR5e DH parameters (d, a, alpha per joint) live in the MuJoCo-free ur5e_dh module, so the
 # simulated arm and the mock's numpy kinematics cannot drift apart.

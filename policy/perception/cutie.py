@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sgdapp.policy.segment import ROBOT_LABEL, Frame, SegmentError, check_frame, load_tensors
+from sgdapp.policy.perception.segment import ROBOT_LABEL, Frame, SegmentError, check_frame, load_tensors
 
 CUTIE_SIZES = ("small", "base")
 

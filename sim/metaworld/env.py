@@ -1,6 +1,7 @@
-"""MetaWorld v3 as an sgdapp observation source: the paper's benchmark through our contracts.
+"""MetaWorld v3 behind the `Env` protocol: the paper's benchmark through our contracts.
 
-A `MetaWorldEnv` wraps one goal-observable MetaWorld task and speaks `drivers.interfaces`:
+A `MetaWorldEnv` wraps one goal-observable MetaWorld task and speaks `drivers.interfaces`
+(`reset(seed)`, `step(action)`, `success()`, `max_steps`, like the stand-in and the rig):
 
 * **Camera**: `corner2` rendered by our own `RGBDLRenderer` (colour, depth in metres along the
   optical axis, 0 where nothing is hit, and a label image), 128x128 by default as in DP3. K
@@ -276,17 +277,15 @@ class MetaWorldEnv:
         self.expert = type(self.expert)()
         return self.observe()
 
-    def step(self, action: Action) -> tuple[Observation, dict[str, Any]]:
-        """Apply one action (one MetaWorld step: 5 physics steps of 2.5 ms)."""
-        return self.step_raw(to_metaworld(action, self.action_scale))
-
-    def step_raw(self, a: np.ndarray) -> tuple[Observation, dict[str, Any]]:
+    def step(self, action: Action) -> Observation:
+        """Apply one action (one MetaWorld step: 5 physics steps of 2.5 ms); MetaWorld's info is
+        `last_info` afterwards."""
         if self._raw_obs is None:
             raise RuntimeError("reset() the environment first")
-        self._raw_obs, _, _, _, info = self.env.step(np.asarray(a, np.float32))
+        self._raw_obs, _, _, _, info = self.env.step(to_metaworld(action, self.action_scale))
         self.steps += 1
         self.last_info = info
-        return self.observe(), info
+        return self.observe()
 
     def expert_action(self) -> Action:
         """MetaWorld's scripted policy on the current state, in our convention."""
@@ -294,13 +293,19 @@ class MetaWorldEnv:
             raise RuntimeError("reset() the environment first")
         return from_metaworld(self.expert.get_action(self._raw_obs), self.action_scale)
 
-    @property
     def success(self) -> bool:
         return bool(self.last_info.get("success", 0.0))
 
     @property
+    def max_steps(self) -> int:
+        return self.config.max_steps
+
+    @property
     def done(self) -> bool:
         return self.steps >= self.config.max_steps
+
+    def end_episode(self, fault: BaseException | None = None) -> None:
+        """Nothing to stop: a MetaWorld step is a function call."""
 
     # -- state ---------------------------------------------------------------------------
     def fingertips(self) -> np.ndarray:

@@ -28,7 +28,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from sgdapp.policy.segment import (
+from sgdapp.policy.perception.segment import (
     ClickPoint,
     Frame,
     SegmentError,
@@ -230,7 +230,7 @@ class SamSegmenter:
     def _encode(self, rgb: np.ndarray) -> None:
         """Resize the long side to the encoder's size, normalise and pad (the model's own preprocess)."""
         import torch
-        from sgdapp.policy.segment_click import frame_key
+        from sgdapp.policy.perception.click import frame_key
 
         key = frame_key(Frame(rgb, np.zeros(1, np.float32), np.eye(3), np.eye(4)))
         if key == self._key:

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from sgdapp.policy.segment import (
+from sgdapp.policy.perception.click import ClickConfig, Scene, analyse, grabcut_refine, keep_connected
+from sgdapp.policy.perception.segment import (
     ROBOT_LABEL,
     Frame,
     SegmentError,
@@ -26,7 +27,6 @@ from sgdapp.policy.segment import (
     oracle_mapping,
     project,
 )
-from sgdapp.policy.segment_click import ClickConfig, Scene, analyse, grabcut_refine, keep_connected
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The paper's MetaWorld benchmark (Table 1 and its region/camera studies) as resumable cells.
 
-    .venv-mw/bin/python benchmarks/metaworld.py [--experiments main,region,camera]
+    .venv-mw/bin/python benchmarks/metaworld_tables.py [--experiments main,region,camera]
         [--tasks push,pick-place,coffee-pull] [--presets sgd,dp3,dp3-crop] [--seeds 0] [--episodes 20]
         [--steps 1500] [--batch 64] [--train-args '--lr 5e-4 --points 256 --threads 1'] [--report-only]
 
@@ -48,7 +48,7 @@ from paper_tables import (
     train_preset_and_flags,
     write_json_atomic,
 )
-from sgdapp.sim.metaworld import TASKS, workspace_crop  # the adapter module; it imports MetaWorld only when used
+from sgdapp.sim.metaworld.env import TASKS, workspace_crop  # the adapter module; it imports MetaWorld only when used
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -146,7 +146,7 @@ def train_stats(log: Path) -> dict:
 def n_labels(task: str) -> int:
     """Object categories of a task (bodies and goal markers), passed to `sgdapp train --objects` so a
     marker hidden in the first demo's frames cannot shrink the label space."""
-    from sgdapp.sim.metaworld import TASKS  # the adapter module; it imports MetaWorld only when used
+    from sgdapp.sim.metaworld.env import TASKS  # the adapter module; it imports MetaWorld only when used
 
     return TASKS[task].n_labels
 

@@ -1,11 +1,11 @@
-"""The deploy engine: first-frame mask, then the lead's closed loop (`app.rollout.run_episode`).
+"""The deploy engine: first-frame mask, then the one closed loop (`app.rollout.run_episode`) on a `RigEnv`.
 
 One control thread owns the robot, the camera and the renderer; the screen (or the headless
 command) sends it commands and reads `Snapshot`s. The stop key must halt the arm within one
-control cycle, but the loop only looks at `should_stop` between 10 Hz steps, so the robot is
-wrapped in `HaltableRobot`: once halted, the very next servo call stops the arm and raises,
-which the loop turns into a stopped, logged episode. Each run is written as an MCAP episode
-of the log dataset (teleop "policy"), dry runs included.
+control cycle, but the loop only looks at `should_stop` between 10 Hz steps, so the env reaches
+the robot through `HaltableRobot`: once halted, the very next servo call stops the arm, and the
+loop ends the episode as stopped and logged. Each run is written as an MCAP episode of the log
+dataset (teleop "policy"), dry runs included.
 """
 
 from __future__ import annotations
@@ -19,65 +19,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sgdapp.app.hardware import Rig, RigSource
+from sgdapp.app.hardware import Rig
 from sgdapp.app.masking import TrackingLabeler, obs_frame
-from sgdapp.app.rollout import ChunkPolicy, OracleLabeler, RolloutConfig, RolloutResult, StepRecord, run_episode
-from sgdapp.drivers.interfaces import Observation, RobotError
+from sgdapp.app.rig_env import HaltedError, RigEnv
+from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, OracleLabeler, RolloutResult, StepRecord, run_episode
+from sgdapp.drivers.interfaces import Observation, ProtectiveStopError, ProtectiveStopRecovery
 from sgdapp.recorder.dataset import Dataset
 from sgdapp.recorder.writer import EpisodeInfo
 
 log = logging.getLogger(__name__)
-
-
-class HaltedError(RobotError):
-    """The operator pressed stop; the arm was stopped before this servo command."""
-
-
-class HaltableRobot:
-    """A Robot proxy that refuses every servo command once `halted` is set, stopping the arm."""
-
-    def __init__(self, robot: Any, halted: threading.Event) -> None:
-        self.robot, self.halted = robot, halted
-        self.period = robot.period
-        self.cycles_after_halt = 0
-
-    def _gate(self) -> None:
-        if self.halted.is_set():
-            self.robot.stop()
-            raise HaltedError("stopped by the operator (stop key)")
-
-    def servo_tcp(self, tcp: np.ndarray) -> None:
-        self._gate()
-        self.robot.servo_tcp(tcp)
-
-    def servo_joints(self, q: np.ndarray) -> None:
-        self._gate()
-        self.robot.servo_joints(q)
-
-    def sync(self):
-        s = self.robot.sync()
-        if self.halted.is_set():
-            self.cycles_after_halt += 1
-        return s
-
-    def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
-        if not self.halted.is_set():
-            self.robot.set_gripper(position, speed, force)
-
-    def state(self):
-        return self.robot.state()
-
-    def stop(self) -> None:
-        self.robot.stop()
-
-    def close(self) -> None:
-        self.robot.close()
-
-    def __enter__(self) -> HaltableRobot:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 @dataclass
@@ -114,9 +64,11 @@ class DeploySession:
 
     def __init__(self, rig: Rig, policy: ChunkPolicy, options: DeployOptions) -> None:
         self.rig, self.policy, self.options = rig, policy, options
-        self.halted = threading.Event()
-        self.robot = HaltableRobot(rig.robot, self.halted)
-        self.source = RigSource(rig, max_steps=options.max_steps)
+        # A real controller's watchdog halts the arm when a step's work outlasts it: the env streams
+        # from a servo thread there (see app.rig_env).
+        self.env = RigEnv(rig, max_steps=options.max_steps, dry_run=options.dry_run)
+        self.halted = self.env.halted
+        self.robot = self.env.robot
         self._commands: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._closing = threading.Event()
         self._lock = threading.Lock()
@@ -160,7 +112,7 @@ class DeploySession:
         self._commands.put(("run", labels))
 
     def halt(self) -> None:
-        self.halted.set()
+        self.env.halt()
 
     def recover(self) -> None:
         """Protective stop recovery on the real arm (the driver's unlock-and-restart sequence)."""
@@ -199,20 +151,17 @@ class DeploySession:
             if release is not None:
                 release()
 
-    def _fault(self, exc: BaseException | str) -> dict[str, Any]:
-        text = str(exc)
-        if "ProtectiveStop" in text or type(exc).__name__ == "ProtectiveStopError":
-            from sgdapp.drivers.dashboard import PROTECTIVE_STOP_RECOVERY
-
-            return {"recovery": tuple(PROTECTIVE_STOP_RECOVERY), "robot_status": "PROTECTIVE STOP"}
+    @staticmethod
+    def _fault(exc: BaseException | None) -> dict[str, Any]:
+        if isinstance(exc, ProtectiveStopError):
+            return {"recovery": tuple(exc.recovery), "robot_status": "PROTECTIVE STOP"}
         return {}
 
     def _handle(self, cmd: str, arg: Any) -> None:
         if cmd == "prepare":
             if arg is not None:
                 self.seed = int(arg)
-            self.halted.clear()
-            obs = self.source.reset(self.seed)
+            obs = self.env.reset(self.seed)
             self._publish(mode="mask", obs=obs, labels=None, step=0, seed=self.seed, result=None, recovery=(),
                           robot_status=self._robot_status(),
                           message="click the task objects (enter accepts)" if self.options.mask == "click"
@@ -220,11 +169,11 @@ class DeploySession:
         elif cmd == "run":
             self._run_episode(arg)
         elif cmd == "recover":
-            fn = getattr(self.rig.robot, "recover_protective_stop", None)
-            if fn is None:
+            robot = self.rig.robot
+            if not isinstance(robot, ProtectiveStopRecovery):
                 self._publish(message="this robot has no protective-stop recovery (the stand-in never stops)")
                 return
-            fn()
+            robot.recover_protective_stop()
             self._publish(mode="done", recovery=(), robot_status=self._robot_status(),
                           message="protective stop cleared, program restarted; n starts a new episode")
 
@@ -239,8 +188,7 @@ class DeploySession:
 
     def _run_episode(self, labels: np.ndarray | None) -> None:
         opts = self.options
-        self.halted.clear()
-        self.robot.cycles_after_halt = 0
+        self.env.clear_halt()
         if opts.mask == "oracle":
             labeler: Any = OracleLabeler()
         else:
@@ -250,14 +198,36 @@ class DeploySession:
             from sgdapp.app.masking import make_tracker
 
             labeler = TrackingLabeler(labels, make_tracker(opts.tracker))
-        writer = None
-        if self.log is not None:
-            lock = self.log.lock()
-            lock.__enter__()
+        if self.log is None:
+            result = self._rollout(labeler, None)
+        else:
             info = EpisodeInfo(task=opts.task, robot=self.rig.kind, camera=self.rig.camera.info, teleop="policy",
                                seed=self.seed, operator_note=f"deploy of {opts.checkpoint}",
                                extra={"checkpoint": opts.checkpoint, "dry_run": opts.dry_run, "mask": opts.mask})
-            writer = self.log.begin_episode(info)
+            with self.log.lock():  # released however the episode ends, so the next one can log
+                writer = self.log.begin_episode(info)
+                result = None
+                try:
+                    result = self._rollout(labeler, writer)
+                finally:
+                    ok = bool(result.success) if result is not None else False
+                    note = (result.error or "") if result is not None else "interrupted"
+                    entry = self.log.finish_episode(writer, success=ok, note=note)
+                    self._publish(logged=[*self.snapshot.logged, entry.path])
+        self.results.append(result)
+        fault = self._fault(result.fault)
+        verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")
+        self._publish(mode="error" if fault else "done", result=result, episode=len(self.results),
+                      policy_ms=float(np.median(result.policy_ms)) if result.policy_ms else 0.0,
+                      robot_status=self._robot_status() if not fault else fault["robot_status"],
+                      recovery=fault.get("recovery", ()),
+                      message=f"episode {len(self.results)}: {verdict} after {result.steps} steps"
+                              f"{' (' + result.error + ')' if result.error else ''}; n: next scene, escape: quit")
+        self.seed += 1
+
+    def _rollout(self, labeler: Any, writer: Any) -> RolloutResult:
+        """The closed loop from a fresh observation, every step logged to `writer` (if any)."""
+        opts = self.options
         started = time.monotonic()
         self._publish(mode="running", step=0, message="running: space stops the arm")
 
@@ -269,39 +239,9 @@ class DeploySession:
             self._publish(obs=rec.obs, labels=rec.obs.labels, step=rec.step + 1, robot_status=status,
                           message=f"running {time.monotonic() - started:5.1f} s: space stops the arm")
 
-        success = self.rig.env.success if (self.rig.kind == "sim" and self.rig.env is not None) else None
-        streamer = self.source.streamer.config  # the same stream as recording on this rig
-        # A real controller's watchdog halts the arm when a step's work outlasts it: stream from a thread.
-        config = RolloutConfig(max_steps=opts.max_steps, extra_steps=opts.extra_steps, streamer=streamer,
-                               servo_thread=self.rig.kind != "sim")
-        result: RolloutResult | None = None
-        policy = self.policy
-        try:
-            result = run_episode(self.robot, self.rig.camera, policy, labeler, config, success=success,
-                                 on_step=on_step, should_stop=self.halted.is_set, dry_run=opts.dry_run)
-        finally:
-            hold = getattr(self.rig.robot, "hold", None)
-            if hold is not None and not self.halted.is_set():
-                try:
-                    hold()  # the log is closed and hashed next: keep the watchdog out of it
-                except RobotError as exc:
-                    log.warning("could not hold the arm after the episode: %s", exc)
-            if result is not None and self.halted.is_set() and (result.error is None or "HaltedError" in result.error):
-                result.error = "stopped by the operator"
-            if writer is not None:
-                ok = bool(result.success) if result is not None else False
-                note = (result.error or "") if result is not None else "interrupted"
-                entry = self.log.finish_episode(writer, success=ok, note=note)
-                self._publish(logged=[*self.snapshot.logged, entry.path])
-                lock.__exit__(None, None, None)
-        self.results.append(result)
-        self.source.streamer.reset(self.rig.robot.state().tcp)
-        fault = self._fault(result.error or "")
-        verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")
-        self._publish(mode="error" if fault else "done", result=result, episode=len(self.results),
-                      policy_ms=float(np.median(result.policy_ms)) if result.policy_ms else 0.0,
-                      robot_status=self._robot_status() if not fault else fault["robot_status"],
-                      recovery=fault.get("recovery", ()),
-                      message=f"episode {len(self.results)}: {verdict} after {result.steps} steps"
-                              f"{' (' + result.error + ')' if result.error else ''}; n: next scene, escape: quit")
-        self.seed += 1
+        result = run_episode(self.env, self.policy, labeler, self.env.observe(),
+                             EpisodeSettings(max_steps=opts.max_steps, extra_steps=opts.extra_steps),
+                             on_step=on_step, should_stop=self.halted.is_set)
+        if self.halted.is_set() and (result.error is None or isinstance(result.fault, HaltedError)):
+            result.error = "stopped by the operator"
+        return result

@@ -10,7 +10,7 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from sgdapp.drivers.mock_ur import MockURController
+    from sgdapp.drivers.mock_ur.controller import MockURController
 
 POWER_OFF, IDLE, RUNNING = 3, 5, 7
 SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 6

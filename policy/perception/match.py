@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from sgdapp.policy.segment import ROBOT_LABEL, ClickPoint, Frame, SegmentError
-from sgdapp.policy.segment_click import ClickConfig, Scene, analyse
-from sgdapp.policy.track import palette, palette_distance
+from sgdapp.policy.perception.click import ClickConfig, Scene, analyse
+from sgdapp.policy.perception.segment import ROBOT_LABEL, ClickPoint, Frame, SegmentError
+from sgdapp.policy.perception.tracker import palette, palette_distance
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from sgdapp.drivers import rtde_protocol as rp
 from sgdapp.drivers.interfaces import RobotError
+from sgdapp.drivers.ur5e import rtde_protocol as rp
 
 log = logging.getLogger(__name__)
 

@@ -21,10 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from sgdapp.drivers import rtde_protocol as rp
-from sgdapp.drivers import ur5e_dh, urscript
 from sgdapp.drivers.interfaces import Robot, RobotError, RobotState
-from sgdapp.drivers.mock_dashboard import (
+from sgdapp.drivers.mock_ur.dashboard import (
     IDLE,
     POWER_OFF,
     RUNNING,
@@ -33,10 +31,13 @@ from sgdapp.drivers.mock_dashboard import (
     SAFETY_ROBOT_EMERGENCY_STOP,
     dashboard_reply,
 )
-from sgdapp.drivers.mock_gripper import GripperEmulator
-from sgdapp.drivers.mock_net import TcpServer
-from sgdapp.drivers.mock_program import ProgramEmulator
+from sgdapp.drivers.mock_ur.gripper import GripperEmulator
+from sgdapp.drivers.mock_ur.net import TcpServer
+from sgdapp.drivers.mock_ur.program import ProgramEmulator
 from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
+from sgdapp.drivers.ur5e import dh as ur5e_dh
+from sgdapp.drivers.ur5e import rtde_protocol as rp
+from sgdapp.drivers.ur5e import urscript
 
 log = logging.getLogger(__name__)
 

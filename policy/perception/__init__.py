@@ -1,0 +1,1 @@
+"""Task-relevant masks: segmentation backends (click, match, SAM) and tracking (reprojection, Cutie)."""
