@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from sgdapp.app.evaluation import EvalSettings, evaluate, wilson_interval
-from sgdapp.app.rollout import OracleLabeler, RolloutConfig, run_episode
+from sgdapp.app.evaluation import EvalSettings, evaluate, standin_env, wilson_interval
+from sgdapp.app.rollout import EpisodeSettings, OracleLabeler, run_episode
 from sgdapp.app.seeds import EVAL_SEED_BASE, check_disjoint, eval_seeds, is_demo_seed
 from sgdapp.drivers.interfaces import Action
 from sgdapp.sim.env import SimConfig, SimEnv
@@ -66,8 +66,16 @@ class ExpertAsPolicy:
         return [self.expert.act(history[-1])]
 
 
+def evaluate_standin(policy, settings, **hooks):
+    env = standin_env(settings)
+    try:
+        return evaluate(env, policy, settings, **hooks)
+    finally:
+        env.close()
+
+
 def test_a_policy_that_never_moves_scores_zero():
-    report = evaluate(ZeroPolicy(), EvalSettings(task="push", episodes=2, width=96, height=72))
+    report = evaluate_standin(ZeroPolicy(), EvalSettings(task="push", episodes=2, width=96, height=72))
     assert report.successes == 0 and report.success_rate == 0.0
     assert {"task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high"} <= set(report.to_dict())
     assert all(r["steps"] == 200 for r in report.per_episode)  # ran to the time limit
@@ -80,24 +88,23 @@ def test_expert_actions_through_ruckig_and_servo_still_succeed():
     def started(_seed, env):
         policy.env = env
 
-    report = evaluate(policy, EvalSettings(task="pick-place", episodes=3, width=96, height=72),
-                      episode_started=started)
+    report = evaluate_standin(policy, EvalSettings(task="pick-place", episodes=3, width=96, height=72),
+                              episode_started=started)
     assert report.successes == 3, report.per_episode
     assert all(r["steps_to_success"] for r in report.per_episode)
 
 
 def test_a_nan_from_the_policy_stops_the_arm_and_fails_the_episode():
     env = SimEnv("push", SimConfig(width=96, height=72))
-    env.reset(EVAL_SEED_BASE)
+    first = env.reset(EVAL_SEED_BASE)
 
     class NaNPolicy(ZeroPolicy):
         def act(self, history):
             return [Action(np.array([np.nan, 0, 0]), 0.0)]
 
     q0 = env.robot.state().q
-    res = run_episode(env.robot, env.camera, NaNPolicy(), OracleLabeler(), RolloutConfig(max_steps=5),
-                      success=env.success)
-    assert not res.success and "finite" in res.error
+    res = run_episode(env, NaNPolicy(), OracleLabeler(), first, EpisodeSettings(max_steps=5))
+    assert not res.success and "finite" in res.error and isinstance(res.fault, ValueError) and res.steps == 0
     for _ in range(50):
         env.robot.sync()
     assert np.abs(env.robot.state().q - q0).max() < 1e-3  # nothing moved
@@ -106,47 +113,57 @@ def test_a_nan_from_the_policy_stops_the_arm_and_fails_the_episode():
 
 def test_workspace_clamp_keeps_a_wild_policy_inside_the_box():
     env = SimEnv("push", SimConfig(width=96, height=72))
-    env.reset(EVAL_SEED_BASE + 1)
+    first = env.reset(EVAL_SEED_BASE + 1)
 
     class DownPolicy(ZeroPolicy):
         def act(self, history):
             return [Action(np.array([0.0, 0.0, -0.05]), 1.0) for _ in range(3)]  # straight into the table
 
-    cfg = RolloutConfig(max_steps=30)
-    run_episode(env.robot, env.camera, DownPolicy(), OracleLabeler(), cfg, success=None)
-    assert env.robot.state().tcp[2, 3] >= cfg.streamer.box.lo[2] - 0.003
+    res = run_episode(env, DownPolicy(), OracleLabeler(), first, EpisodeSettings(max_steps=30))
+    assert res.steps == 30 and res.error is None
+    assert env.robot.state().tcp[2, 3] >= env.streamer_config.box.lo[2] - 0.003
     env.close()
 
 
 def test_streaming_continues_while_a_slow_policy_thinks():
-    """With the servo thread the arm is servoed every cycle while the policy thinks."""
+    """With the servo thread (a real arm's rig env) the arm is servoed every cycle while the policy thinks."""
     import time as _time
 
-    env = SimEnv("push", SimConfig(width=96, height=72))
-    env.reset(EVAL_SEED_BASE + 2)
+    from sgdapp.app.hardware import RigSpec, build_rig
+    from sgdapp.app.rig_env import RigEnv
+
+    rig = build_rig(RigSpec(task="push", width=96, height=72, realtime=False))
+    env = RigEnv(rig, servo_thread=True)
+    first = env.reset(EVAL_SEED_BASE + 2)
     synced = []
-    real_sync = env.robot.sync
+    real_sync = rig.robot.sync
 
     def counting_sync():
         synced.append(_time.perf_counter())
         return real_sync()
 
-    env.robot.sync = counting_sync
+    rig.robot.sync = counting_sync
 
     class SlowPolicy(ZeroPolicy):
+        calls = 0
+
         def act(self, history):
             n = len(synced)
             _time.sleep(0.15)  # longer than a UR watchdog
-            self.during = len(synced) - n
+            self.calls += 1
+            if self.calls == 2:  # mid-episode (before the first step the arm is held, not streamed)
+                self.during = len(synced) - n
             return [Action(np.array([0.01, 0.0, 0.0]), 0.0) for _ in range(3)]
 
     policy = SlowPolicy()
-    run_episode(env.robot, env.camera, policy, OracleLabeler(),
-                RolloutConfig(max_steps=3, servo_thread=True), success=None)
+    try:
+        res = run_episode(env, policy, OracleLabeler(), first, EpisodeSettings(max_steps=6))
+    finally:
+        rig.close()
+    assert res.steps == 6 and res.error is None and policy.calls == 2
     assert policy.during > 10  # the servo loop kept running through the 150 ms of thinking
-    gaps = np.diff(synced)
+    gaps = np.diff(synced)  # every cycle from the first step to the end of the episode
     assert gaps.max() < 0.1  # never starved for a watchdog period
-    env.close()
 
 
 def test_click_masks_in_the_loop_follow_the_oracle():
@@ -191,8 +208,8 @@ class PoseRecorder(ZeroPolicy):
 def test_uncalibrated_camera_moves_the_frames_but_not_the_extrinsics(calibrated):
     offset = (0.0, 0.0, 0.0, 0.0, 0.0, 15.0)
     policy = PoseRecorder()
-    report = evaluate(policy, EvalSettings(task="push", episodes=1, width=96, height=72, camera_offset=offset,
-                                           calibrated=calibrated))
+    report = evaluate_standin(policy, EvalSettings(task="push", episodes=1, width=96, height=72,
+                                                   camera_offset=offset, calibrated=calibrated))
     assert report.calibrated is calibrated
     env = SimEnv("push", SimConfig(width=96, height=72, camera_offset=offset))
     nominal = SimEnv("push", SimConfig(width=96, height=72))
