@@ -21,8 +21,7 @@ to the task's `sgdapp.sim.metaworld.workspace_crop` (MetaWorld world frame; the 
 the workspace. Plain `dp3` keeps the presets' +-1 m box, so table top, walls and part of the
 floor fill most of its farthest-point sample.
 
-This script never imports the `metaworld` package itself (its own file name would shadow it);
-only the subprocesses do.
+This script never imports the `metaworld` package itself; only the subprocesses do.
 """
 
 from __future__ import annotations
@@ -35,8 +34,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_tables import (
+from paper_tables import (  # a sibling: `python benchmarks/metaworld_tables.py` puts benchmarks/ on the path
     CAMERA_OFFSETS,
     Budget,
     Cell,

@@ -17,10 +17,11 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from sgdapp.app.metaworld_run import ExpertPolicy, rollout
-from sgdapp.app.rollout import observation_arrays
+from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, OracleLabeler, RolloutResult, load_policy, run_episode
 from sgdapp.app.seeds import eval_seeds
+from sgdapp.drivers.interfaces import Action, Observation
 from sgdapp.sim.metaworld.env import MetaWorldConfig, MetaWorldEnv
+from sgdapp.sim.metaworld.expert import ExpertPolicy
 
 
 @dataclass
@@ -49,7 +50,35 @@ class Trace:
         self.max_closure = max(self.max_closure, env.gripper_opening())
 
 
-def describe(name: str, ep, tr: Trace) -> str:
+class Traced:
+    """The env with `trace` called after every step (MetaWorld's info is `env.last_info` then)."""
+
+    def __init__(self, env: MetaWorldEnv, trace: Trace) -> None:
+        self.env, self.trace = env, trace
+        self.max_steps = env.max_steps
+
+    def reset(self, seed: int) -> Observation:
+        return self.env.reset(seed)
+
+    def step(self, action: Action) -> Observation:
+        obs = self.env.step(action)
+        self.trace(self.env)
+        return obs
+
+    def success(self) -> bool:
+        return self.env.success()
+
+    def end_episode(self, fault: BaseException | None = None) -> None:
+        self.env.end_episode(fault)
+
+
+def rollout(env: MetaWorldEnv, policy: ChunkPolicy, seed: int, trace: Trace) -> RolloutResult:
+    """One episode through the evaluation's loop (`sgdapp metaworld eval`), traced."""
+    traced = Traced(env, trace)
+    return run_episode(traced, policy, OracleLabeler(), traced.reset(seed), EpisodeSettings(gripper_threshold=None))
+
+
+def describe(name: str, ep: RolloutResult, tr: Trace) -> str:
     fmt = lambda v: "-" if v is None else f"{v:>3d}"  # noqa: E731
     end = "" if tr.obj_end is None else " ".join(f"{v:+.3f}" for v in tr.obj_end)
     goal = "" if tr.goal is None else " ".join(f"{v:+.3f}" for v in tr.goal)
@@ -64,12 +93,11 @@ def angle_deg(u: np.ndarray, v: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
-def heading_error_deg(policy, env: MetaWorldEnv, seed: int, n: int) -> float:
+def heading_error_deg(policy: ChunkPolicy, env: MetaWorldEnv, seed: int, n: int) -> float:
     """Angle between the policy's and the expert's xy motion over the first `n` steps of a scene."""
     obs = env.reset(seed)
     policy.reset()
-    hist = [observation_arrays(obs)] * int(policy.cfg.n_obs_steps)
-    ours = np.asarray(policy.act(hist), float)[:n, :2].sum(axis=0)
+    ours = sum((a.delta_xyz[:2] for a in policy.act([obs] * policy.n_obs_steps)[:n]), np.zeros(2))
     theirs = np.zeros(2)
     for _ in range(n):
         a = env.expert_action()
@@ -78,21 +106,22 @@ def heading_error_deg(policy, env: MetaWorldEnv, seed: int, n: int) -> float:
     return angle_deg(ours, theirs)
 
 
-def along_expert(policy, env: MetaWorldEnv, seed: int, every: int = 3) -> list[tuple[int, float, float]]:
+def along_expert(policy: ChunkPolicy, env: MetaWorldEnv, seed: int, every: int = 3) -> list[tuple[int, float, float]]:
     """(step, heading error in degrees, gripper command difference) of the policy's next action
     against the expert's, queried on the expert's own trajectory every `every` steps while the
     expert moves more than 3 mm in xy: where along the task the policy stops acting like it."""
     obs = env.reset(seed)
     policy.reset()
-    hist: deque = deque(maxlen=int(policy.cfg.n_obs_steps))
+    hist: deque[Observation] = deque(maxlen=policy.n_obs_steps)
     out = []
-    while not env.done and not env.success:
-        hist.append(observation_arrays(obs))
+    while not env.done and not env.success():
+        hist.append(obs)
         a = env.expert_action()
         if env.steps % every == 0 and np.linalg.norm(a.delta_xyz[:2]) > 3e-3:
-            ours = np.asarray(policy.act(list(hist)), float)[0]
-            out.append((env.steps, angle_deg(ours[:2], a.delta_xyz[:2]), abs(ours[3] - a.gripper)))
-        obs, _ = env.step(a)
+            hist_padded = [hist[0]] * (policy.n_obs_steps - len(hist)) + list(hist)
+            ours = policy.act(hist_padded)[0]
+            out.append((env.steps, angle_deg(ours.delta_xyz[:2], a.delta_xyz[:2]), abs(ours.gripper - a.gripper)))
+        obs = env.step(a)
     return out
 
 
@@ -109,9 +138,7 @@ def main() -> None:
                     help="only query the policy along the expert's trajectory and print where it disagrees")
     args = ap.parse_args()
 
-    from sgdapp.policy.inference import Policy
-
-    policy = Policy.from_checkpoint(args.ckpt, threads=1, seed=args.seed)
+    policy = load_policy(args.ckpt, seed=args.seed, threads=1)
     env = MetaWorldEnv(args.task, MetaWorldConfig(region_scale=args.region_scale))
     if args.along_expert:
         rows: list[tuple[int, float, float]] = []
@@ -141,12 +168,13 @@ def main() -> None:
         return
     expert = ExpertPolicy(env)
     wins = {"policy": 0, "expert": 0}
+    pol: ChunkPolicy
     try:
         for s in eval_seeds(args.seed, args.episodes):
             print(f"seed {s}")
             for name, pol in (("policy", policy), ("expert", expert)):
                 tr = Trace()
-                ep = rollout(env, pol, s, on_step=tr)
+                ep = rollout(env, pol, s, tr)
                 wins[name] += ep.success
                 print(describe(name, ep, tr), flush=True)
     finally:

@@ -168,8 +168,8 @@ def expert_extent(env: MetaWorldEnv, seeds: int, box: tuple[float, ...] | None) 
                             kept.setdefault(c, []).append(inside(pts[m], box).mean())
             for c, p in (("tcp", obs.h[None, :3]), ("fingertips", obs.h[3:].reshape(2, 3))):
                 lo[c], hi[c] = np.minimum(lo[c], p.min(axis=0)), np.maximum(hi[c], p.max(axis=0))
-            obs, _ = env.step(env.expert_action())
-        successes += env.success
+            obs = env.step(env.expert_action())
+        successes += env.success()
     print(f"  expert episodes (k=1, {seeds} seeds, {successes} successful, 200 steps):")
     for c in lo:
         print(f"    {c:14s} min {fmt(lo[c])} max {fmt(hi[c])}")

@@ -77,7 +77,7 @@ def test_object_points_land_on_the_objects(task):
 def test_h_is_tcp_and_finger_sites(push):
     obs = push.reset(0)
     for _ in range(5):
-        obs, _ = push.step(push.expert_action())
+        obs = push.step(push.expert_action())
     right = push.data.site("rightEndEffector").xpos
     left = push.data.site("leftEndEffector").xpos
     np.testing.assert_allclose(obs.h[3:6], right, atol=1e-9)
@@ -91,7 +91,7 @@ def test_gripper_state_follows_the_command(push):
     push.reset(1)
     for g in (1.0, 0.0):
         for _ in range(15):
-            obs, _ = push.step(Action(np.zeros(3), g))
+            obs = push.step(Action(np.zeros(3), g))
         assert (obs.gripper > 0.8) if g else (obs.gripper < 0.2)
 
 
@@ -249,8 +249,8 @@ def test_the_expert_evaluates_on_the_same_scenes_through_the_cli(tmp_path, capsy
     """`--expert` rolls MetaWorld's scripted policy through our rollout and action conversion: it
     solves push (its demos always do), on the evaluation seeds a checkpoint gets."""
     from sgdapp.app.cli import main
-    from sgdapp.app.metaworld_run import EXPERT
     from sgdapp.app.seeds import eval_seeds
+    from sgdapp.sim.metaworld.expert import EXPERT
 
     out = tmp_path / "expert.json"
     assert main(["metaworld", "eval", "--expert", "--task", "push", "--episodes", "2", "--out", str(out)]) == 0
@@ -330,15 +330,15 @@ def test_the_workspace_crop_follows_the_carried_object_and_the_hand():
             seed += 1
             obs = env.reset(seed)
         lifted = 0.0
-        while not env.done and not env.success:
+        while not env.done and not env.success():
             pts, lab = backproject(obs.depth, obs.K, obs.T_base_camera, obs.labels, 0.05, 3.0)
             inside = in_box(pts, box)
             obj = lab == 1
             assert (inside[obj] | (pts[obj, 2] < 0.0011)).all()
             assert inside[hand_points(env, pts, lab)].all()
             lifted = max(lifted, float(env.object_positions()["obj"][2]))
-            obs, _ = env.step(env.expert_action())
-        assert env.success and lifted > 0.1  # it was carried up to the goal inside the box
+            obs = env.step(env.expert_action())
+        assert env.success() and lifted > 0.1  # it was carried up to the goal inside the box
     finally:
         env.close()
 
@@ -368,8 +368,9 @@ def test_the_failure_diagnostics_measure_the_policy_against_the_expert(push, mon
     expert's next action (0 degrees off), one that reverses its motion (180 degrees off)."""
     import importlib.util
 
-    from sgdapp.app.metaworld_run import ExpertPolicy, rollout
     from sgdapp.app.seeds import eval_seeds
+    from sgdapp.drivers.interfaces import Action
+    from sgdapp.sim.metaworld.expert import ExpertPolicy
 
     path = Path(__file__).resolve().parents[1] / "scripts" / "metaworld_failures.py"
     spec = importlib.util.spec_from_file_location("mw_failures", path)
@@ -379,9 +380,7 @@ def test_the_failure_diagnostics_measure_the_policy_against_the_expert(push, mon
 
     class Reversed(ExpertPolicy):
         def act(self, history):
-            a = super().act(history)
-            a[:, :3] *= -1.0
-            return a
+            return [Action(-a.delta_xyz, a.gripper, source=a.source) for a in super().act(history)]
 
     seed = eval_seeds(0, 1)[0]
     echo, reverse = ExpertPolicy(push), Reversed(push)
@@ -391,7 +390,7 @@ def test_the_failure_diagnostics_measure_the_policy_against_the_expert(push, mon
     assert len(rows) > 3 and max(r[1] for r in rows) < 0.1 and max(r[2] for r in rows) < 1e-9
     assert min(r[1] for r in failures.along_expert(reverse, push, seed, every=5)) > 179
     trace = failures.Trace()
-    episode = rollout(push, echo, seed, on_step=trace)
+    episode = failures.rollout(push, echo, seed, trace)
     assert episode.success and trace.near_step is not None and trace.min_obj_to_target < 0.07
     assert np.linalg.norm(trace.obj_end[:2] - trace.goal[:2]) < 0.07
     assert failures.describe("expert", episode, trace).split()[1] == "ok"
@@ -399,19 +398,16 @@ def test_the_failure_diagnostics_measure_the_policy_against_the_expert(push, mon
 
 @pytest.fixture
 def bench(monkeypatch):
-    """benchmarks/metaworld_tables.py under another name (its own would shadow the metaworld package)."""
+    """benchmarks/metaworld_tables.py with its sibling paper_tables, as `python benchmarks/...` would import them."""
     import importlib.util
 
-    root = Path(__file__).resolve().parents[1]
-    monkeypatch.setattr(sys, "path", list(sys.path))  # it puts benchmarks/ first: undone afterwards
-    for name in ("paper_tables", "mw_bench"):
-        monkeypatch.delitem(sys.modules, name, raising=False)
-    spec = importlib.util.spec_from_file_location("mw_bench", root / "benchmarks" / "metaworld.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "mw_bench", module)
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop("paper_tables", None)
+    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    for name in ("paper_tables", "metaworld_tables"):
+        spec = importlib.util.spec_from_file_location(name, root / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        monkeypatch.setitem(sys.modules, name, module)
+        spec.loader.exec_module(module)
+    return sys.modules["metaworld_tables"]
 
 
 def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):

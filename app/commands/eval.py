@@ -77,8 +77,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     env = standin_env(settings)
     try:
-        report = evaluate(env, policy, settings, checkpoint=str(args.ckpt), n_objects=len(TASKS[args.task].labelled_bodies),
-                          on_episode=progress, **hooks)
+        report = evaluate(env, policy, settings, checkpoint=str(args.ckpt),
+                          n_objects=len(TASKS[args.task].labelled_bodies), on_episode=progress, **hooks)
     finally:
         env.close()
     if args.out is not None:
