@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from sgdapp.drivers.interfaces import SgdappError
 from sgdapp.drivers.motion import WorkspaceBox
 
 UR5E_REACH = 0.85
@@ -29,7 +30,7 @@ catches boxes given in millimetres or centred on the wrong frame."""
 REACH_MARGIN = 0.15
 
 
-class CellError(ValueError):
+class CellError(SgdappError, ValueError):
     """A cell file that cannot be used, with the reason."""
 
 

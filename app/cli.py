@@ -14,6 +14,7 @@ import sys
 
 from sgdapp.app import commands
 from sgdapp.app.errors import CliError
+from sgdapp.drivers.interfaces import SgdappError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except CliError as exc:
+    except (CliError, SgdappError) as exc:  # a user-facing error, or any wing's own: one line, no traceback
         print(f"sgdapp {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -24,6 +24,7 @@ from sgdapp.drivers.interfaces import (
     CameraFrame,
     CameraInfo,
     Robot,
+    SgdappError,
 )
 
 ROBOTS = ("sim", "ur5e")
@@ -51,7 +52,7 @@ def add_rig_args(p: argparse.ArgumentParser) -> None:
                    help="cell JSON: home joints and the TCP workspace box (default: the stand-in's table)")
 
 
-class HardwareError(RuntimeError):
+class HardwareError(SgdappError, RuntimeError):
     """The chosen robot or camera cannot be used; the message says why and what to do."""
 
 

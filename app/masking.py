@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sgdapp.drivers.interfaces import Observation
+from sgdapp.drivers.interfaces import Observation, SgdappError
 from sgdapp.policy.perception.match import Match, describe, match_objects
 from sgdapp.policy.perception.segment import (
     ROBOT_LABEL,
@@ -46,7 +46,7 @@ SEGMENTERS = ("click", "sam", "oracle")
 TRACKERS = ("reproject", "cutie", "oracle")
 
 
-class MaskingError(RuntimeError):
+class MaskingError(SgdappError, RuntimeError):
     """Masking cannot go on (bad clicks, no oracle, unreadable episode); the message says why."""
 
 

@@ -23,8 +23,13 @@ from sgdapp.app.evaluation import EpisodeReport, EvalReport, EvalSettings
 from sgdapp.app.evaluation import evaluate as run_evaluation
 from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, load_policy
 from sgdapp.app.seeds import check_disjoint, eval_seeds, is_demo_seed
+from sgdapp.drivers.interfaces import SgdappError
 from sgdapp.sim.metaworld.env import EPISODE_STEPS, MetaWorldConfig, MetaWorldEnv
 from sgdapp.sim.metaworld.expert import EXPERT, ExpertPolicy
+
+
+class DemoError(SgdappError, RuntimeError):
+    """The expert demos cannot be recorded as asked (settings, seeds, too many failures)."""
 
 
 @dataclass
@@ -47,7 +52,7 @@ def record_demos(task: str, out: str | Path, n: int = 10, first_seed: int = 0, m
 
     cfg = config or MetaWorldConfig()
     if cfg.region_scale != 1.0 or any(cfg.camera_offset):
-        raise ValueError("demos come from the demonstrated region and the nominal camera (k = 1, no offset)")
+        raise DemoError("demos come from the demonstrated region and the nominal camera (k = 1, no offset)")
     ds = Dataset.create(out, name=f"metaworld-{task}")
     used = {e.seed for e in ds.entries if e.seed is not None}
     have = [e for e in ds.episodes()]
@@ -63,7 +68,7 @@ def record_demos(task: str, out: str | Path, n: int = 10, first_seed: int = 0, m
                 while seed in used:
                     seed += 1
                 if not is_demo_seed(seed):
-                    raise ValueError(f"seed {seed} is in the evaluation range")
+                    raise DemoError(f"seed {seed} is in the evaluation range")
                 obs = env.reset(seed)
                 info = EpisodeInfo(task=f"metaworld/{task}", robot="sawyer (metaworld v3)", camera=env.camera_info(),
                                    teleop="expert", seed=seed,
@@ -87,7 +92,7 @@ def record_demos(task: str, out: str | Path, n: int = 10, first_seed: int = 0, m
     finally:
         env.close()
     if len(have) < n:
-        raise RuntimeError(f"{task}: only {len(have)} of {n} expert demos succeeded in {attempts} attempts")
+        raise DemoError(f"{task}: only {len(have)} of {n} expert demos succeeded in {attempts} attempts")
     return DemoReport(task, str(Path(out)), len(have), attempts, sorted(e.seed for e in have), failed,
                       float(np.mean(lengths)) if lengths else float("nan"), time.perf_counter() - t0)
 

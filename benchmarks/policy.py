@@ -90,7 +90,7 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     import numpy as np
     import torch
     from sgdapp.policy.inference import Policy
-    from sgdapp.policy.network.diffusion import SGDModel
+    from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
     from sgdapp.policy.normalizer import MinMax, Normalizer
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.sgp import observation_cloud
@@ -105,7 +105,7 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     obs = {"depth": depth, "labels": labels, "K": K, "T_base_camera": T, "h": gripper_h(tcp, 0.0)}
     norm = Normalizer(MinMax(-np.ones(9, np.float32), np.ones(9, np.float32)),
                       MinMax(-np.ones(4, np.float32), np.ones(4, np.float32)))
-    model = SGDModel(cfg)
+    model = PointCloudDiffusionNet(cfg)
     policy = Policy(cfg, model, norm, torch.device("cpu"))  # the DDIM chain through ONNX Runtime where present
     plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the same chain in torch
     lat, lat_torch, cpu, cpu_torch = [], [], [], []

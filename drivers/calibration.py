@@ -26,11 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sgdapp.drivers.interfaces import SgdappError
 
 FORMAT = "sgdapp-hand-eye"
 
 
-class CalibrationError(ValueError):
+class CalibrationError(SgdappError, ValueError):
     """The calibration file is missing, malformed or not a rigid transform; the message names the file."""
 
 

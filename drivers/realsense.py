@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 from sgdapp.drivers.calibration import CalibrationError, HandEyeCalibration, load_calibration
-from sgdapp.drivers.interfaces import CameraFrame, CameraInfo
+from sgdapp.drivers.interfaces import CameraFrame, CameraInfo, SgdappError
 
 
-class RealSenseError(RuntimeError):
+class RealSenseError(SgdappError, RuntimeError):
     """The RealSense cannot be opened or used; the message says what to do."""
 
 

@@ -1,7 +1,9 @@
 """Errors of the policy package; each says what is wrong in words a user can act on."""
 
+from sgdapp.drivers.interfaces import SgdappError
 
-class PolicyError(Exception):
+
+class PolicyError(SgdappError):
     """Base class: the policy cannot produce an action or train."""
 
 

@@ -15,7 +15,7 @@ import torch
 from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.config import PolicyConfig
 from sgdapp.policy.errors import PolicyError, PolicyInputError
-from sgdapp.policy.network.diffusion import Sampler, SGDModel
+from sgdapp.policy.network.diffusion import PointCloudDiffusionNet, Sampler
 from sgdapp.policy.normalizer import Normalizer
 from sgdapp.policy.onnx_sampler import onnx_sampler
 from sgdapp.policy.sgp import Cloud, observation_cloud
@@ -31,7 +31,7 @@ class Policy:
     def __init__(
         self,
         cfg: PolicyConfig,
-        model: SGDModel,
+        model: PointCloudDiffusionNet,
         normalizer: Normalizer,
         device: torch.device,
         seed: int = 0,
@@ -59,7 +59,7 @@ class Policy:
         dev = resolve_device(device)
         if dev.type == "cpu" and threads:
             torch.set_num_threads(threads)
-        model = SGDModel(cfg)
+        model = PointCloudDiffusionNet(cfg)
         ckpt.load_model_state(model, ckpt.load_weights(directory, ema=ema), str(directory))
         return cls(cfg, model.to(dev), ckpt.load_normalizer(directory, cfg), dev, seed)
 

@@ -11,10 +11,10 @@ How: one denoising step (U-Net plus DDIM update, with the step's coefficients as
 traced from the loaded weights and becomes the body of a `Loop` over the schedule. Tracing one
 step, not the unrolled chain, keeps the export under a second. The DDIM coefficients are read
 from the diffusers scheduler the model trains with; the finished graph is checked against the
-torch chain (`SGDModel.ddim`) once when built and is not used if they differ. Everything is
+torch chain (`PointCloudDiffusionNet.ddim`) once when built and is not used if they differ. Everything is
 built in memory: nothing is read from or written to disk.
 
-`OnnxSampler` is a drop-in for `SGDModel.ddim` at batch 1; any other shape, a CUDA tensor, or
+`OnnxSampler` is a drop-in for `PointCloudDiffusionNet.ddim` at batch 1; any other shape, a CUDA tensor, or
 a machine without onnxruntime keeps the torch path (same function, to ~1e-6).
 """
 
@@ -27,7 +27,7 @@ import warnings
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
-from sgdapp.policy.network.diffusion import SGDModel
+from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
 from sgdapp.policy.network.unet import TemporalUNet
 from torch import nn
 
@@ -92,7 +92,7 @@ def _film_weights(unet: TemporalUNet, timesteps: torch.Tensor) -> tuple[np.ndarr
         return torch.cat(w, 1).numpy().astype(np.float32), torch.cat(table, 1).numpy().astype(np.float32)
 
 
-def _sampler_model(model: SGDModel):
+def _sampler_model(model: PointCloudDiffusionNet):
     """The ONNX model: noise (1, H, D), cond (1, C) -> actions (1, H, D), a Loop over the DDIM steps."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -173,7 +173,7 @@ def _sampler_model(model: SGDModel):
 class OnnxSampler:
     """`model.ddim` for noise (1, horizon, action_dim) and a condition (1, C), run by ONNX Runtime."""
 
-    def __init__(self, model: SGDModel, threads: int = 1, tolerance: float = 1e-4):
+    def __init__(self, model: PointCloudDiffusionNet, threads: int = 1, tolerance: float = 1e-4):
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
@@ -201,7 +201,7 @@ class OnnxSampler:
         return self._run(noise, cond)
 
 
-def onnx_sampler(model: SGDModel, threads: int = 1) -> OnnxSampler | None:
+def onnx_sampler(model: PointCloudDiffusionNet, threads: int = 1) -> OnnxSampler | None:
     """An OnnxSampler, or None (torch stays in use) when onnxruntime or the export is not available."""
     try:
         return OnnxSampler(model, threads)

@@ -22,7 +22,7 @@ from sgdapp.policy.augment import augment
 from sgdapp.policy.config import PolicyConfig
 from sgdapp.policy.data import Frames, Samples, fit_normalizer
 from sgdapp.policy.errors import CheckpointError, PolicyError
-from sgdapp.policy.network.diffusion import SGDModel
+from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
 from sgdapp.policy.normalizer import Normalizer
 
 
@@ -137,7 +137,7 @@ class Trainer:
             raise PolicyError("frame labels exceed the config's categories: rebuild the point-cloud cache")
         self.normalizer = normalizer or fit_normalizer(frames, samples, cfg.augment)
         torch.manual_seed(train.seed)
-        self.model = SGDModel(cfg).to(self.device)
+        self.model = PointCloudDiffusionNet(cfg).to(self.device)
         self.ema = EMA(self.model, train.ema_power, train.ema_max_decay)
         self.opt = torch.optim.AdamW(
             self.model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay,

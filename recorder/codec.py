@@ -18,10 +18,11 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from sgdapp.drivers.interfaces import SgdappError
 from sgdapp.recorder import channels as ch
 
 
-class DecodeError(ValueError):
+class DecodeError(SgdappError, ValueError):
     """A message could not be decoded as its channel's schema."""
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sgdapp.drivers.interfaces import SgdappError
 from sgdapp.recorder.reader import EpisodeError, EpisodeReader
 from sgdapp.recorder.rewrite import RepairResult, _fsync_dir, repair_episode, replace_labels
 from sgdapp.recorder.writer import EpisodeInfo, EpisodeWriter, WriterConfig, WriteReport
@@ -36,7 +37,7 @@ FORMAT = "sgdapp-dataset"
 _EP_RE = re.compile(r"^episode_(\d{6,})\.mcap$")
 
 
-class DatasetError(RuntimeError):
+class DatasetError(SgdappError, RuntimeError):
     """The dataset folder or its index is unusable; the message names the file."""
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Footer, Header, Metadata, Schema
+from sgdapp.drivers.interfaces import SgdappError
 
 MAGIC = b"\x89MCAP0\r\n"
 _U64 = struct.Struct("<Q")
@@ -28,7 +29,7 @@ _MSG = struct.Struct("<HIQQ")
 _CHUNK_HEAD = struct.Struct("<QQQI")
 
 
-class McapFormatError(ValueError):
+class McapFormatError(SgdappError, ValueError):
     """The file is not MCAP, or a record in it is malformed."""
 
 

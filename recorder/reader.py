@@ -15,13 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sgdapp.drivers.interfaces import Action
+from sgdapp.drivers.interfaces import Action, SgdappError
 from sgdapp.recorder import channels as ch
 from sgdapp.recorder import codec
 from sgdapp.recorder.mcapio import McapFile, McapFormatError, MessageRef
 
 
-class EpisodeError(ValueError):
+class EpisodeError(SgdappError, ValueError):
     """An episode file cannot be read as an episode; the message names the file (and frame)."""
 
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
-from sgdapp.drivers.interfaces import Action, CameraInfo, Observation
+from sgdapp.drivers.interfaces import Action, CameraInfo, Observation, SgdappError
 from sgdapp.recorder import channels as ch
 from sgdapp.recorder import codec
 
@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 ACTION_SOURCES = ("teleop", "expert", "policy")
 
 
-class RecorderError(RuntimeError):
+class RecorderError(SgdappError, RuntimeError):
     """Recording cannot go on (bad input or I/O failure); the message names file and frame."""
 
 

@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass, field
 
 import numpy as np
-from sgdapp.drivers.interfaces import CameraInfo
+from sgdapp.drivers.interfaces import CameraInfo, SgdappError
 
 
 def rotation_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
@@ -117,7 +117,7 @@ def mujoco_camera_pose(T_base_camera: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return T_base_camera[:3, 3].copy(), quat
 
 
-class GLBackendError(RuntimeError):
+class GLBackendError(SgdappError, RuntimeError):
     """No OpenGL backend could render offscreen."""
 
 

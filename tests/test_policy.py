@@ -9,7 +9,7 @@ from sgdapp.policy.config import FORMAT_VERSION, ConfigError, ModelConfig, Polic
 from sgdapp.policy.data import build_frames, fit_normalizer, make_samples
 from sgdapp.policy.errors import CheckpointError, EmptyCloudError, PolicyInputError
 from sgdapp.policy.inference import Policy
-from sgdapp.policy.network.diffusion import SGDModel
+from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
 from sgdapp.policy.normalizer import MinMax
 from sgdapp.policy.presets import METHOD_PRESETS, SIZES, make_config
 from sgdapp.policy.synthetic import reach_episode
@@ -79,7 +79,7 @@ def test_normaliser_covers_the_augmented_actions():
 
 def test_model_shapes():
     cfg = tiny()
-    m = SGDModel(cfg)
+    m = PointCloudDiffusionNet(cfg)
     pts, lab = torch.randn(3, 2, 64, 3), torch.randint(0, 2, (3, 2, 64))
     h, act = torch.randn(3, 2, 9), torch.rand(3, 4, 4)
     cond = m.condition(pts, lab, h)
@@ -94,7 +94,7 @@ def test_film_table_is_the_per_step_unet():
     """The sampler's precomputed FiLM table gives the U-Net's own output at every DDIM step."""
     cfg = tiny()
     cfg.model.down_dims = (32, 64, 64)  # three levels: every kind of block is in the table
-    m = SGDModel(cfg)
+    m = PointCloudDiffusionNet(cfg)
     with torch.no_grad():
         for p in m.parameters():  # away from the near-zero init so a wrong split would show
             p.add_(torch.randn_like(p) * 0.1)
@@ -136,7 +136,7 @@ def test_onnx_sampler_is_the_torch_chain_and_falls_back_off_its_shape():
 
     cfg = tiny()
     cfg.model.down_dims = (32, 64, 64)  # three levels: down, mid and up blocks, a ConvTranspose
-    m = SGDModel(cfg).eval()
+    m = PointCloudDiffusionNet(cfg).eval()
     with torch.no_grad():
         for p in m.parameters():  # away from the near-zero init so a wrong graph would show
             p.add_(torch.randn_like(p) * 0.1)
@@ -161,7 +161,7 @@ def test_onnx_sampler_that_disagrees_with_torch_is_not_used(monkeypatch):
 
     real = onnx_sampler.ddim_coefficients
     monkeypatch.setattr(onnx_sampler, "ddim_coefficients", lambda s: (real(s)[0] * 1.01, real(s)[1]))
-    m = SGDModel(tiny()).eval()
+    m = PointCloudDiffusionNet(tiny()).eval()
     assert onnx_sampler.onnx_sampler(m) is None
     monkeypatch.setattr(onnx_sampler, "ddim_coefficients", real)
     assert onnx_sampler.onnx_sampler(m) is not None
@@ -183,14 +183,14 @@ def test_policy_keeps_torch_without_onnxruntime(trained, monkeypatch):
 
 def test_horizon_16_and_delta_yaw_shapes():
     cfg = tiny(horizon=16, n_action_steps=8, use_delta_yaw=True)
-    m = SGDModel(cfg)
+    m = PointCloudDiffusionNet(cfg)
     cond = m.condition(torch.randn(2, 2, 64, 3), torch.zeros(2, 2, 64, dtype=torch.long), torch.randn(2, 2, 9))
     assert m.sample(cond, torch.Generator()).shape == (2, 16, 5)
 
 
 def test_encoder_winner_shortcut_matches_full_gradients():
     cfg = tiny()
-    enc = SGDModel(cfg).points.double()
+    enc = PointCloudDiffusionNet(cfg).points.double()
     pts, lab = torch.randn(4, 100, 3, dtype=torch.float64), torch.randint(0, 2, (4, 100))
     w = torch.randn(4, 32, dtype=torch.float64)
     (enc(pts, lab) * w).sum().backward()

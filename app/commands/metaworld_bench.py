@@ -70,7 +70,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise CliError("--demos must be at least 1")
     try:
         rep = run.record_demos(args.task, args.out, n=args.demos, first_seed=args.first_seed)
-    except (RuntimeError, ValueError) as exc:
+    except run.DemoError as exc:
         raise CliError(str(exc)) from None
     print(json.dumps(asdict(rep), indent=2))
     return 0
@@ -99,7 +99,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                            demo_seeds=demo_seeds)
     except PolicyError as exc:
         raise CliError(f"cannot evaluate {args.ckpt}: {exc}") from None
-    report = asdict(rep)
+    report = rep.to_dict()
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2))

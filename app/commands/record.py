@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from sgdapp.app.errors import CliError
+from sgdapp.drivers.interfaces import SgdappError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,9 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sgdapp.app.recording import RecordConfig, record_sim
-    from sgdapp.recorder.dataset import DatasetError
-    from sgdapp.recorder.reader import EpisodeError
-    from sgdapp.recorder.writer import RecorderError, WriterConfig
+    from sgdapp.recorder.writer import WriterConfig
 
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
@@ -84,13 +83,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         entries = record_sim(cfg, width=args.width, height=args.height, region_scale=args.region_scale,
                              log=log, on_frame=on_frame if args.progress else None)
-    except (RecorderError, DatasetError, EpisodeError) as exc:
+    except SgdappError as exc:  # the recorder's, the dataset's, no offscreen OpenGL (GLBackendError), ...
         raise CliError(str(exc)) from exc
     except ValueError as exc:  # bad configuration of the stand-in (e.g. region scale)
-        raise CliError(str(exc)) from exc
-    except RuntimeError as exc:  # e.g. no offscreen OpenGL for the stand-in's camera
-        if type(exc).__name__ != "GLBackendError":
-            raise
         raise CliError(str(exc)) from exc
     ok = sum(e.success is True for e in entries)
     if args.json:

@@ -53,7 +53,9 @@ def _env(task: str, **config):
         raise CliError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
     try:
         return SimEnv(task, SimConfig(**config))
-    except (ValueError, GLBackendError) as exc:
+    except GLBackendError as exc:
+        raise CliError(str(exc)) from None
+    except ValueError as exc:  # a bad configuration (region scale, camera offset)
         raise CliError(str(exc)) from None
 
 

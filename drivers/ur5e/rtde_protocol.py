@@ -12,6 +12,8 @@ import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
+from sgdapp.drivers.interfaces import SgdappError
+
 PROTOCOL_VERSION = 2
 HEADER = struct.Struct(">HB")
 MAX_PACKET = 65535
@@ -35,7 +37,7 @@ KNOWN_TYPES = frozenset({
 LEVEL_EXCEPTION, LEVEL_ERROR, LEVEL_WARNING, LEVEL_INFO = 0, 1, 2, 3
 
 
-class RTDEProtocolError(Exception):
+class RTDEProtocolError(SgdappError):
     """The peer sent bytes that are not valid RTDE; the connection must be closed."""
 
 

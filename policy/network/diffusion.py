@@ -16,7 +16,7 @@ from sgdapp.policy.network.unet import TemporalUNet
 from torch import nn
 
 Sampler = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-"""(initial noise (B, H, D), condition (B, C)) -> normalised actions (B, H, D): `SGDModel.ddim`."""
+"""(initial noise (B, H, D), condition (B, C)) -> normalised actions (B, H, D): `PointCloudDiffusionNet.ddim`."""
 
 
 def _scheduler_kwargs(cfg: PolicyConfig) -> dict:
@@ -29,7 +29,7 @@ def _scheduler_kwargs(cfg: PolicyConfig) -> dict:
     }
 
 
-class SGDModel(nn.Module):
+class PointCloudDiffusionNet(nn.Module):
     """Point cloud + h history -> condition; condition + noisy actions -> denoised actions.
 
     All tensors here are normalised: h and actions in [-1, 1], points in reference-frame metres.

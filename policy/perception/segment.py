@@ -14,11 +14,12 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from sgdapp.drivers.interfaces import SgdappError
 
 ROBOT_LABEL = 255  # what the stand-in's renderer writes on the robot; never an object here
 
 
-class SegmentError(ValueError):
+class SegmentError(SgdappError, ValueError):
     """Input a segmenter or tracker cannot use (a click outside the image, missing depth, ...)."""
 
 
