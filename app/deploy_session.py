@@ -77,7 +77,7 @@ class DeploySession:
         self.seed = options.seed
         self.results: list[RolloutResult] = []
         self.log = Dataset.create(options.log_dir) if options.log_dir is not None else None
-        self._segmenter = None
+        self._segmenter: Any = None  # the click segmenter, made on first use
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> DeploySession:
@@ -214,6 +214,7 @@ class DeploySession:
                     note = (result.error or "") if result is not None else "interrupted"
                     entry = self.log.finish_episode(writer, success=ok, note=note)
                     self._publish(logged=[*self.snapshot.logged, entry.path])
+        assert result is not None  # the rollout returned: only an exception leaves it unset
         self.results.append(result)
         fault = self._fault(result.fault)
         verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from sgdapp.app.rollout import StepRecord
-from sgdapp.recorder.dataset import Dataset
-from sgdapp.recorder.writer import EpisodeInfo
+from sgdapp.recorder.dataset import Dataset, EpisodeEntry
+from sgdapp.recorder.writer import EpisodeInfo, EpisodeWriter
 
 
 class EpisodeLogger:
@@ -15,11 +16,11 @@ class EpisodeLogger:
     def __init__(self, folder: Path, task: str, checkpoint: str, robot: str = "sim") -> None:
         self.dataset = Dataset.create(folder)
         self.task, self.checkpoint, self.robot = task, checkpoint, robot
-        self._writer = None
-        self._lock = None
-        self.entries = []
+        self._writer: EpisodeWriter | None = None
+        self._lock: Any = None  # the dataset lock's context while an episode is written
+        self.entries: list[EpisodeEntry] = []
 
-    def started(self, seed: int, env) -> None:
+    def started(self, seed: int, env: Any) -> None:
         self._lock = self.dataset.lock()
         self._lock.__enter__()
         info = EpisodeInfo(task=self.task, robot=self.robot, camera=env.camera_info, teleop="policy", seed=seed,

@@ -93,7 +93,8 @@ def record_demos(task: str, out: str | Path, n: int = 10, first_seed: int = 0, m
         env.close()
     if len(have) < n:
         raise DemoError(f"{task}: only {len(have)} of {n} expert demos succeeded in {attempts} attempts")
-    return DemoReport(task, str(Path(out)), len(have), attempts, sorted(e.seed for e in have), failed,
+    seeds = sorted(e.seed for e in have if e.seed is not None)
+    return DemoReport(task, str(Path(out)), len(have), attempts, seeds, failed,
                       float(np.mean(lengths)) if lengths else float("nan"), time.perf_counter() - t0)
 
 

@@ -144,7 +144,7 @@ class RecordSession:
         self._snap = Snapshot(episode=existing, target=episodes, seed=self.seed,
                               entries=sorted(self.ds.entries, key=lambda e: e.id))
         self._thread: threading.Thread | None = None
-        self._dataset_lock = None
+        self._dataset_lock: Any = None  # the dataset lock's context, held from start to close
         self._holding = False
         self._recording = threading.Event()  # an episode is queued or running
         self.error: BaseException | None = None
@@ -326,6 +326,8 @@ class RecordSession:
             self.error = exc
             return
         halted = self.source.halted.is_set()
+        if entry is None:
+            return
         if halted:
             entry = self.ds.update_entry(entry.id, note=(entry.note + " halted by the operator").strip())
         self.seed += 1

@@ -179,7 +179,7 @@ class PySpaceMouseSource:
 
     def __init__(self, opener: Callable[[], object] | None = None) -> None:
         try:
-            import pyspacemouse  # type: ignore[import-not-found]
+            import pyspacemouse
         except ImportError as exc:
             raise RuntimeError("no SpaceMouse support: install the optional extra, pip install 'sgdapp[spacemouse]'") \
                 from exc
@@ -198,7 +198,7 @@ class PySpaceMouseSource:
 
 def spacemouse_available() -> bool:
     try:
-        import pyspacemouse  # type: ignore[import-not-found]  # noqa: F401
+        import pyspacemouse  # noqa: F401
     except ImportError:
         return False
     return True

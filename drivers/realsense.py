@@ -52,7 +52,7 @@ def list_devices(rs: Any) -> list[tuple[str, str]]:
 
 def _import_rs() -> Any:
     try:
-        import pyrealsense2 as rs  # type: ignore[import-not-found]
+        import pyrealsense2 as rs
     except ImportError as exc:
         raise RealSenseError("RealSense support is not installed: pip install 'sgdapp[realsense]' "
                              "(pyrealsense2)") from exc

@@ -193,3 +193,30 @@ async def test_protective_stop_shows_recovery_steps_and_r_recovers(tmp_path):
         mock.close()
     e = Dataset.open(tmp_path / "log").entries
     assert len(e) == 1 and "ProtectiveStop" in e[0].note and e[0].success is False
+
+
+def test_a_log_that_fails_to_start_leaves_the_next_episode_loggable(tmp_path, monkeypatch):
+    """The log dataset's lock is released however an episode's start fails (it used to stay held,
+    so every later episode failed as locked by this very process)."""
+    session, _ = make(tmp_path, max_steps=3, realtime=False)
+    real = session.log.begin_episode
+    calls = []
+
+    def fails_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise OSError("disk full")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(session.log, "begin_episode", fails_once)
+    try:
+        session._handle("prepare", None)
+        with pytest.raises(OSError, match="disk full"):
+            session._handle("run", None)
+        session._handle("prepare", None)
+        session._handle("run", None)
+        assert session.snapshot.result.steps == 3 and session.snapshot.mode == "done"
+    finally:
+        session.rig.close()
+    entries = Dataset.open(tmp_path / "log").entries
+    assert len(calls) == 2 and len(entries) == 1 and entries[0].frames == 3

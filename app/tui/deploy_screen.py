@@ -101,6 +101,8 @@ class DeployScreen(ModeScreen):
 
     def _segment(self) -> None:
         obs = self.session.snapshot.obs
+        if obs is None:
+            return
         try:
             self.labels = self.session.segment(obs, self.points)
             self.note = f"object {self.obj}; {int(self.labels.max(initial=0))} object(s) in the mask"
