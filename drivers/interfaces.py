@@ -103,7 +103,7 @@ class Action:
 
 @dataclass(frozen=True)
 class Observation:
-    """One step of everything the policy may see (DESIGN.md section 4)."""
+    """One step of everything the policy may see."""
 
     t: float
     rgb: np.ndarray

@@ -52,8 +52,8 @@ class Policy:
         """Load a checkpoint folder (EMA weights by default). Raises CheckpointError.
 
         On a CPU, `threads` sets torch's (process-wide) thread count: batch-1 inference is
-        many small ops, and one thread measured 4x faster than two (49 vs 204 ms per act);
-        None leaves it alone.
+        many small ops, where extra threads cost more than they save (benchmarks/policy.py
+        measures it); None leaves it alone.
         """
         cfg = ckpt.load_config(directory)
         dev = resolve_device(device)

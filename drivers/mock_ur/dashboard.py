@@ -1,4 +1,4 @@
-"""The mock controller's dashboard server replies (RTDE.md lists the exact strings).
+"""The mock controller's dashboard server replies (the strings a UR controller sends).
 
 Kept apart from `mock_ur` because it is a table of replies and their effects on the controller
 state; `MockURController.dashboard_reply` calls it under the controller's lock.

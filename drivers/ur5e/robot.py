@@ -17,6 +17,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 from sgdapp.drivers import interfaces
@@ -44,6 +45,22 @@ class ControlProgramError(RobotError):
     """The control program is not running or halted the arm (watchdog, limit, IK)."""
 
 
+class ControllerPorts(Protocol):
+    """Where a controller listens (the mock's `MockPorts` fits)."""
+
+    @property
+    def rtde(self) -> int: ...
+
+    @property
+    def dashboard(self) -> int: ...
+
+    @property
+    def secondary(self) -> int: ...
+
+    @property
+    def gripper(self) -> int: ...
+
+
 @dataclass(frozen=True)
 class UR5eConfig:
     host: str = "127.0.0.1"
@@ -66,11 +83,10 @@ class UR5eConfig:
     finger_stroke: float = 0.085  # m, 2F-85; fingertips are placed either side of the TCP
 
     @staticmethod
-    def for_ports(ports: object, host: str = "127.0.0.1", **overrides: object) -> UR5eConfig:
+    def for_ports(ports: ControllerPorts, host: str = "127.0.0.1", **overrides: Any) -> UR5eConfig:
         """A config for a controller whose ports are given as attributes (e.g. the mock's)."""
-        return UR5eConfig(host=host, rtde_port=ports.rtde, dashboard_port=ports.dashboard,  # type: ignore[attr-defined]
-                          script_port=ports.secondary, gripper_port=ports.gripper,  # type: ignore[attr-defined]
-                          **overrides)  # type: ignore[arg-type]
+        return UR5eConfig(host=host, rtde_port=ports.rtde, dashboard_port=ports.dashboard,
+                          script_port=ports.secondary, gripper_port=ports.gripper, **overrides)
 
 
 class UR5eRobot:

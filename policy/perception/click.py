@@ -203,7 +203,7 @@ def grabcut_refine(scene: Scene, seed: np.ndarray, fg_clicks: np.ndarray, bg: np
 
 
 def frame_key(frame: Frame) -> bytes:
-    """A content hash of a frame's images (~0.5 ms), so a cache never serves another frame's analysis."""
+    """A content hash of a frame's images, so a cache never serves another frame's analysis."""
     h = hashlib.blake2b(digest_size=16)
     h.update(np.ascontiguousarray(frame.rgb).tobytes())
     h.update(np.ascontiguousarray(frame.depth).tobytes())
@@ -213,7 +213,7 @@ def frame_key(frame: Frame) -> bytes:
 
 
 class ClickSegmenter:
-    """Depth-aware click segmentation (see the module docstring); ~10-60 ms per frame on one core."""
+    """Depth-aware click segmentation (see the module docstring)."""
 
     name = "click"
 
