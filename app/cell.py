@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from sgdapp.drivers.interfaces import SgdappError
 from sgdapp.drivers.motion import WorkspaceBox
 
 UR5E_REACH = 0.85
@@ -29,7 +30,7 @@ catches boxes given in millimetres or centred on the wrong frame."""
 REACH_MARGIN = 0.15
 
 
-class CellError(ValueError):
+class CellError(SgdappError, ValueError):
     """A cell file that cannot be used, with the reason."""
 
 
@@ -67,7 +68,7 @@ def _numbers(value: object, n: int, what: str) -> tuple[float, ...]:
 
 def parse_cell(data: object, source: str = "cell file") -> CellConfig:
     """Validate a decoded cell file (see the module docstring) into a CellConfig."""
-    from sgdapp.drivers.ur5e_model import JOINT_LOWER, JOINT_UPPER
+    from sgdapp.drivers.ur5e.model import JOINT_LOWER, JOINT_UPPER
 
     if not isinstance(data, dict):
         raise CellError(f"{source}: expected a JSON object with home_q and workspace")

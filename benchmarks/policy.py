@@ -40,7 +40,7 @@ def _timed(fn, reps: int, warmup: int = 2) -> list[float]:
 def _train_case(size: str, batch: int, points: int, reps: int, threads: int, q) -> None:
     import torch
     from sgdapp.policy.data import Frames, make_samples
-    from sgdapp.policy.diffusion import count_parameters
+    from sgdapp.policy.network.diffusion import count_parameters
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.train import TrainConfig, Trainer
 
@@ -90,8 +90,8 @@ def _cond_dim(cfg) -> int:
 def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     import numpy as np
     import torch
-    from sgdapp.policy.diffusion import SGDModel
     from sgdapp.policy.inference import Policy
+    from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
     from sgdapp.policy.normalizer import MinMax, Normalizer
     from sgdapp.policy.presets import make_config
     from sgdapp.policy.sgp import observation_cloud
@@ -106,7 +106,7 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     obs = {"depth": depth, "labels": labels, "K": K, "T_base_camera": T, "h": gripper_h(tcp, 0.0)}
     norm = Normalizer(MinMax(-np.ones(9, np.float32), np.ones(9, np.float32)),
                       MinMax(-np.ones(4, np.float32), np.ones(4, np.float32)))
-    model = SGDModel(cfg)
+    model = PointCloudDiffusionNet(cfg)
     policy = Policy(cfg, model, norm, torch.device("cpu"))  # the DDIM chain through ONNX Runtime where present
     plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the same chain in torch
     lat, lat_torch, cpu, cpu_torch = [], [], [], []

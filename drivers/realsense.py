@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 from sgdapp.drivers.calibration import CalibrationError, HandEyeCalibration, load_calibration
-from sgdapp.drivers.interfaces import CameraFrame, CameraInfo
+from sgdapp.drivers.interfaces import CameraFrame, CameraInfo, SgdappError
 
 
-class RealSenseError(RuntimeError):
+class RealSenseError(SgdappError, RuntimeError):
     """The RealSense cannot be opened or used; the message says what to do."""
 
 
@@ -52,7 +52,7 @@ def list_devices(rs: Any) -> list[tuple[str, str]]:
 
 def _import_rs() -> Any:
     try:
-        import pyrealsense2 as rs  # type: ignore[import-not-found]
+        import pyrealsense2 as rs
     except ImportError as exc:
         raise RealSenseError("RealSense support is not installed: pip install 'sgdapp[realsense]' "
                              "(pyrealsense2)") from exc

@@ -15,8 +15,8 @@ import torch
 from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.config import ConfigError, PolicyConfig, apply_overrides
 from sgdapp.policy.data import in_current_frame
-from sgdapp.policy.diffusion import Sampler, SGDModel
 from sgdapp.policy.errors import PolicyError, PolicyInputError
+from sgdapp.policy.network.diffusion import PointCloudDiffusionNet, Sampler
 from sgdapp.policy.normalizer import Normalizer
 from sgdapp.policy.onnx_sampler import onnx_sampler
 from sgdapp.policy.sgp import Cloud, observation_cloud
@@ -36,7 +36,7 @@ class Policy:
     def __init__(
         self,
         cfg: PolicyConfig,
-        model: SGDModel,
+        model: PointCloudDiffusionNet,
         normalizer: Normalizer,
         device: torch.device,
         seed: int = 0,
@@ -58,8 +58,8 @@ class Policy:
         """Load a checkpoint folder (EMA weights by default). Raises CheckpointError.
 
         On a CPU, `threads` sets torch's (process-wide) thread count: batch-1 inference is
-        many small ops, and one thread measured 4x faster than two (49 vs 204 ms per act);
-        None leaves it alone.
+        many small ops, where extra threads cost more than they save (benchmarks/policy.py
+        measures it); None leaves it alone.
         """
         cfg = ckpt.load_config(directory)
         if overrides:
@@ -71,7 +71,7 @@ class Policy:
         dev = resolve_device(device)
         if dev.type == "cpu" and threads:
             torch.set_num_threads(threads)
-        model = SGDModel(cfg)
+        model = PointCloudDiffusionNet(cfg)
         ckpt.load_model_state(model, ckpt.load_weights(directory, ema=ema), str(directory))
         return cls(cfg, model.to(dev), ckpt.load_normalizer(directory, cfg), dev, seed)
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 from typing import ClassVar
 
 import numpy as np
+from sgdapp.app.deploy_session import DeploySession, DeploySnapshot
 from sgdapp.app.tui.app import ModeScreen, SgdApp
-from sgdapp.app.tui.deploy_session import DeploySession, DeploySnapshot
 from sgdapp.app.tui.image import ImageView, depth_to_rgb, overlay_labels
 from sgdapp.app.tui.mask_screen import ClickableImage
-from sgdapp.policy.segment import ClickPoint
+from sgdapp.policy.perception.segment import ClickPoint
 from textual.app import ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal
@@ -101,6 +101,8 @@ class DeployScreen(ModeScreen):
 
     def _segment(self) -> None:
         obs = self.session.snapshot.obs
+        if obs is None:
+            return
         try:
             self.labels = self.session.segment(obs, self.points)
             self.note = f"object {self.obj}; {int(self.labels.max(initial=0))} object(s) in the mask"

@@ -1,4 +1,4 @@
-"""The mock controller's dashboard server replies (RTDE.md lists the exact strings).
+"""The mock controller's dashboard server replies (the strings a UR controller sends).
 
 Kept apart from `mock_ur` because it is a table of replies and their effects on the controller
 state; `MockURController.dashboard_reply` calls it under the controller's lock.
@@ -10,7 +10,7 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from sgdapp.drivers.mock_ur import MockURController
+    from sgdapp.drivers.mock_ur.controller import MockURController
 
 POWER_OFF, IDLE, RUNNING = 3, 5, 7
 SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 6

@@ -18,10 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sgdapp.app.hardware import Rig, RigSource
+from sgdapp.app.hardware import Rig
 from sgdapp.app.recording import record_episode
+from sgdapp.app.rig_env import RigEnv
 from sgdapp.app.teleop import TeleopOperator
-from sgdapp.drivers.interfaces import Observation
+from sgdapp.drivers.interfaces import Action, CameraInfo, Observation
 from sgdapp.recorder.dataset import Dataset, DatasetError, EpisodeEntry
 from sgdapp.recorder.reader import EpisodeError, EpisodeReader
 from sgdapp.recorder.writer import EpisodeInfo, WriterConfig
@@ -89,13 +90,13 @@ class Snapshot:
 
 
 class _EpisodeSource:
-    """The rig source with a user 'stop' folded into `done`, so record_episode ends cleanly."""
+    """The rig env with a user 'stop' folded into `done`, so record_episode ends cleanly."""
 
-    def __init__(self, inner: RigSource, stop: threading.Event) -> None:
+    def __init__(self, inner: RigEnv, stop: threading.Event) -> None:
         self.inner, self.stop = inner, stop
 
     @property
-    def camera_info(self):
+    def camera_info(self) -> CameraInfo:
         return self.inner.camera_info
 
     @property
@@ -108,8 +109,8 @@ class _EpisodeSource:
     def reset(self, seed: int) -> Observation:
         return self.inner.reset(seed)
 
-    def step(self, action):
-        return self.inner.step(action)
+    def step(self, action: Action) -> Observation:
+        return self.inner.teleop_step(action)
 
     def success(self) -> bool:
         return self.inner.success()
@@ -131,7 +132,7 @@ class RecordSession:
         self.extra_steps = extra_steps
         self.note = note
         self.idle_period = 1.0 / idle_hz
-        self.source = RigSource(rig, max_steps=max_steps)
+        self.source = RigEnv(rig, max_steps=max_steps)
         self.ds = Dataset.create(dataset)
         existing = check_resume(self.ds, task, rig.kind, self.source.camera_info)
         seeds = [e.seed for e in self.ds.entries if e.seed is not None]
@@ -143,7 +144,7 @@ class RecordSession:
         self._snap = Snapshot(episode=existing, target=episodes, seed=self.seed,
                               entries=sorted(self.ds.entries, key=lambda e: e.id))
         self._thread: threading.Thread | None = None
-        self._dataset_lock = None
+        self._dataset_lock: Any = None  # the dataset lock's context, held from start to close
         self._holding = False
         self._recording = threading.Event()  # an episode is queued or running
         self.error: BaseException | None = None
@@ -325,6 +326,8 @@ class RecordSession:
             self.error = exc
             return
         halted = self.source.halted.is_set()
+        if entry is None:
+            return
         if halted:
             entry = self.ds.update_entry(entry.id, note=(entry.note + " halted by the operator").strip())
         self.seed += 1

@@ -17,15 +17,17 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
-from sgdapp.drivers import urscript
-from sgdapp.drivers.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, DashboardConfig
+from sgdapp.drivers import interfaces
 from sgdapp.drivers.interfaces import RobotError, RobotState, UnreachableTargetError
 from sgdapp.drivers.robotiq import RobotiqConfig, RobotiqGripper
-from sgdapp.drivers.rtde_client import ControllerState, RTDEClient, RTDEConfig
 from sgdapp.drivers.transforms import matrix_to_pose, matrix_to_rotvec, pose_to_matrix
-from sgdapp.drivers.urscript import Mode, ProgramConfig, ProgramState
+from sgdapp.drivers.ur5e import urscript
+from sgdapp.drivers.ur5e.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, DashboardConfig
+from sgdapp.drivers.ur5e.rtde_client import ControllerState, RTDEClient, RTDEConfig
+from sgdapp.drivers.ur5e.urscript import Mode, ProgramConfig, ProgramState
 
 log = logging.getLogger(__name__)
 
@@ -33,14 +35,30 @@ ROBOT_MODE_RUNNING, ROBOT_MODE_IDLE, ROBOT_MODE_POWER_OFF = 7, 5, 3
 RUNTIME_PLAYING = 2
 
 
-class ProtectiveStopError(RobotError):
+class ProtectiveStopError(interfaces.ProtectiveStopError):
     """The controller's safety system stopped the arm; see `recovery` for what to do."""
 
-    recovery = PROTECTIVE_STOP_RECOVERY
+    recovery = tuple(PROTECTIVE_STOP_RECOVERY)
 
 
 class ControlProgramError(RobotError):
     """The control program is not running or halted the arm (watchdog, limit, IK)."""
+
+
+class ControllerPorts(Protocol):
+    """Where a controller listens (the mock's `MockPorts` fits)."""
+
+    @property
+    def rtde(self) -> int: ...
+
+    @property
+    def dashboard(self) -> int: ...
+
+    @property
+    def secondary(self) -> int: ...
+
+    @property
+    def gripper(self) -> int: ...
 
 
 @dataclass(frozen=True)
@@ -65,11 +83,10 @@ class UR5eConfig:
     finger_stroke: float = 0.085  # m, 2F-85; fingertips are placed either side of the TCP
 
     @staticmethod
-    def for_ports(ports: object, host: str = "127.0.0.1", **overrides: object) -> UR5eConfig:
+    def for_ports(ports: ControllerPorts, host: str = "127.0.0.1", **overrides: Any) -> UR5eConfig:
         """A config for a controller whose ports are given as attributes (e.g. the mock's)."""
-        return UR5eConfig(host=host, rtde_port=ports.rtde, dashboard_port=ports.dashboard,  # type: ignore[attr-defined]
-                          script_port=ports.secondary, gripper_port=ports.gripper,  # type: ignore[attr-defined]
-                          **overrides)  # type: ignore[arg-type]
+        return UR5eConfig(host=host, rtde_port=ports.rtde, dashboard_port=ports.dashboard,
+                          script_port=ports.secondary, gripper_port=ports.gripper, **overrides)
 
 
 class UR5eRobot:

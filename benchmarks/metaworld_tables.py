@@ -1,6 +1,6 @@
 """The paper's MetaWorld benchmark (Table 1 and its region/camera studies) as resumable cells.
 
-    .venv-mw/bin/python benchmarks/metaworld.py [--experiments main,region,camera]
+    .venv-mw/bin/python benchmarks/metaworld_tables.py [--experiments main,region,camera]
         [--tasks push,pick-place,coffee-pull] [--presets sgd,dp3,dp3-crop] [--seeds 0] [--episodes 20]
         [--steps 1500] [--batch 64] [--train-args '--lr 5e-4 --points 256 --threads 1'] [--report-only]
 
@@ -21,8 +21,7 @@ to the task's `sgdapp.sim.metaworld.workspace_crop` (MetaWorld world frame; the 
 the workspace. Plain `dp3` keeps the presets' +-1 m box, so table top, walls and part of the
 floor fill most of its farthest-point sample.
 
-This script never imports the `metaworld` package itself (its own file name would shadow it);
-only the subprocesses do.
+This script never imports the `metaworld` package itself; only the subprocesses do.
 """
 
 from __future__ import annotations
@@ -35,8 +34,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_tables import (
+from paper_tables import (  # a sibling: `python benchmarks/metaworld_tables.py` puts benchmarks/ on the path
     CAMERA_OFFSETS,
     Budget,
     Cell,
@@ -48,7 +46,7 @@ from paper_tables import (
     train_preset_and_flags,
     write_json_atomic,
 )
-from sgdapp.sim.metaworld import TASKS, workspace_crop  # the adapter module; it imports MetaWorld only when used
+from sgdapp.sim.metaworld.env import TASKS, workspace_crop  # the adapter module; it imports MetaWorld only when used
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -146,7 +144,7 @@ def train_stats(log: Path) -> dict:
 def n_labels(task: str) -> int:
     """Object categories of a task (bodies and goal markers), passed to `sgdapp train --objects` so a
     marker hidden in the first demo's frames cannot shrink the label space."""
-    from sgdapp.sim.metaworld import TASKS  # the adapter module; it imports MetaWorld only when used
+    from sgdapp.sim.metaworld.env import TASKS  # the adapter module; it imports MetaWorld only when used
 
     return TASKS[task].n_labels
 
