@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from sgdapp.app.failures import EpisodeTrace, TaskState, classify_failure, count_failures
 from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, Labeler, OracleLabeler, StepRecord, run_episode
 from sgdapp.app.seeds import eval_seeds
 from sgdapp.drivers.interfaces import Env
@@ -66,6 +67,8 @@ class EpisodeReport:
     steps_to_success: int | None
     error: str | None
     policy_ms_median: float | None
+    failure: str | None = None
+    """Why it failed (app.failures), where the env knows the task's state; None on success."""
 
 
 @dataclass
@@ -88,6 +91,8 @@ class EvalReport:
     gripper_threshold: float | None = None
     machine: str = field(default_factory=lambda: f"{platform.machine()} {platform.processor()}".strip())
     checkpoint: str | None = None
+    failures: dict[str, int] = field(default_factory=dict)
+    """Failed episodes per failure class (app.failures), where the env knows the task's state."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -119,15 +124,26 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
     seeds = eval_seeds(settings.seed, settings.episodes)
     reports: list[EpisodeReport] = []
     t0 = time.perf_counter()
+    state = env if isinstance(env, TaskState) else None  # a simulator: failures can be classified
     for seed in seeds:
         first = env.reset(seed)
         if episode_started is not None:
             episode_started(seed, env)
-        hook = None if on_step is None else (lambda rec, s=seed: on_step(s, rec))
+        trace = EpisodeTrace()
+
+        def hook(rec: StepRecord, s: int = seed, trace: EpisodeTrace = trace) -> None:
+            if state is not None:
+                trace.add(rec.obs.tcp[:3, 3], rec.action.gripper if rec.action is not None else 0.0, state.object_pos())
+            if on_step is not None:
+                on_step(s, rec)
+
         res = run_episode(env, policy, make_labeler(settings.masks, n_objects), first, settings.loop, on_step=hook)
         ms = sorted(res.policy_ms)
+        failure = None
+        if not res.success and state is not None:
+            failure = classify_failure(trace, state.grasping, res.error)
         rep = EpisodeReport(seed=seed, success=res.success, steps=res.steps, steps_to_success=res.steps_to_success,
-                            error=res.error, policy_ms_median=ms[len(ms) // 2] if ms else None)
+                            error=res.error, policy_ms_median=ms[len(ms) // 2] if ms else None, failure=failure)
         reports.append(rep)
         if episode_finished is not None:
             episode_finished(seed, env, rep)
@@ -143,7 +159,8 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
                       mean_steps_to_success=sum(done) / len(done) if done else None,
                       wall_s=time.perf_counter() - t0,
                       max_steps=settings.loop.max_steps if settings.loop.max_steps is not None else env.max_steps,
-                      gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint)
+                      gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint,
+                      failures=count_failures([r.failure for r in reports]))
 
 
 def standin_env(settings: EvalSettings) -> SimEnv:

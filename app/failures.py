@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -29,6 +30,16 @@ GRASP_CLASSES = ("error", "never_closed", "closed_on_nothing", "dropped", "place
                  "stalled")
 CONTACT_CLASSES = ("error", "never_touched", "timed_out_moving", "stalled")
 FAILURE_CLASSES = tuple(dict.fromkeys(GRASP_CLASSES + CONTACT_CLASSES))
+
+
+@runtime_checkable
+class TaskState(Protocol):
+    """An environment that knows where the task's object is (a simulator; a real cell does not)."""
+
+    @property
+    def grasping(self) -> bool: ...
+
+    def object_pos(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)

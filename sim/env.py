@@ -166,6 +166,11 @@ class SimEnv:
     def object_pos(self) -> np.ndarray:
         return self.task.object_pos(self.model, self.data)
 
+    @property
+    def grasping(self) -> bool:
+        """Whether the task's object must be carried (for the failure classes of an episode)."""
+        return self.task.grasping
+
     def close(self) -> None:
         if self._camera is not None:
             self._camera.close()

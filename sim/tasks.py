@@ -91,6 +91,7 @@ class Task(ABC):
     goal_region: ClassVar[Region | None]  # None: a fixed goal (k scales the start region only)
     time_limit_s: ClassVar[float] = 20.0
     min_separation: ClassVar[float] = 0.12  # object start to goal, metres (xy)
+    grasping: ClassVar[bool] = False  # the object must be carried (for the failure classes of an episode)
 
     def __init__(self) -> None:
         self.goal = np.zeros(3)
@@ -156,6 +157,7 @@ class Task(ABC):
 class PickPlace(Task):
     name = "pick-place"
     description = "Pick the red cube and place it on the green target."
+    grasping = True
     labelled_bodies = ("cube", "target")
     object_region = Region((0.46, -0.15), (0.05, 0.05))
     goal_region = Region((0.46, 0.15), (0.05, 0.05))
@@ -250,6 +252,7 @@ class SweepInto(Task):
 class ShelfPlace(Task):
     name = "shelf-place"
     description = "Pick the red cube and place it on top of the grey shelf."
+    grasping = True
     labelled_bodies = ("cube", "shelf")
     object_region = Region((0.44, -0.14), (0.05, 0.05))
     goal_region = Region((0.52, 0.16), (0.04, 0.04))

@@ -66,3 +66,40 @@ def test_pushing_tasks(obj_moves, tcp_moves, want):
 def test_counts_skip_successes_and_keep_the_class_order():
     assert count_failures([None, "dropped", "never_closed", None, "dropped"]) == {"never_closed": 1, "dropped": 2}
     assert list(count_failures(["stalled", "error"])) == ["error", "stalled"]
+
+
+class _Still:
+    """No motion; the gripper held open or closed."""
+
+    n_obs_steps = 1
+
+    def __init__(self, gripper: float) -> None:
+        self.gripper = gripper
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, history):
+        import numpy as np
+        from sgdapp.drivers.interfaces import Action
+
+        return [Action(np.zeros(3), self.gripper)]
+
+
+@pytest.mark.parametrize(("task", "gripper", "want"), [
+    ("pick-place", 0.0, "never_closed"), ("pick-place", 1.0, "closed_on_nothing"), ("push", 0.0, "never_touched")])
+def test_eval_reports_why_episodes_failed(task, gripper, want):
+    """Through the one evaluation harness on the stand-in: the classes land in each episode's report
+    and in the report's counts."""
+    from sgdapp.app.evaluation import EvalSettings, evaluate, standin_env
+    from sgdapp.app.rollout import EpisodeSettings
+
+    settings = EvalSettings(task=task, episodes=2, seed=99, width=64, height=48, loop=EpisodeSettings(max_steps=12))
+    env = standin_env(settings)
+    try:
+        report = evaluate(env, _Still(gripper), settings)
+    finally:
+        env.close()
+    assert report.successes == 0
+    assert [e["failure"] for e in report.per_episode] == [want, want]
+    assert report.failures == {want: 2}

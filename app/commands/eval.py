@@ -75,7 +75,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     def progress(rep) -> None:
         if not args.json:
-            state = "success" if rep.success else ("FAIL: " + rep.error if rep.error else "fail")
+            state = "success" if rep.success else ("FAIL: " + rep.error if rep.error else f"fail: {rep.failure}")
             print(f"seed {rep.seed}: {state} ({rep.steps} steps)", flush=True)
 
     env = standin_env(settings)
@@ -93,6 +93,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
               f"(95% CI {100 * report.ci95_low:.1f}-{100 * report.ci95_high:.1f}), k={report.region_scale}, "
               f"camera offset {report.camera_offset}{'' if report.calibrated else ' (uncalibrated)'}, "
               f"{report.wall_s:.0f} s")
+        if report.failures:
+            print("failures: " + ", ".join(f"{name} {n}" for name, n in report.failures.items()))
         if args.record is not None:
             print(f"episodes logged in {args.record}")
     return 0

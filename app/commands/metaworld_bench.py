@@ -104,4 +104,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.out.write_text(json.dumps(report, indent=2))
     print(f"{args.task}: {rep.successes}/{rep.episodes} successful ({100 * rep.success_rate:.0f}%, 95% CI "
           f"{100 * rep.ci95_low:.0f}-{100 * rep.ci95_high:.0f}%), k={rep.region_scale:g}, {rep.wall_s:.0f} s")
+    if rep.failures:
+        print("failures: " + ", ".join(f"{name} {n}" for name, n in rep.failures.items()))
     return 0

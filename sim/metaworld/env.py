@@ -49,6 +49,8 @@ class TaskSpec:
     goal_sites: tuple[str, ...] = ()  # goal markers (sites) labelled after the bodies
     fixed: tuple[str, ...] = ()
     """Labelled bodies or sites at the same place in every scene (measured over reset seeds)."""
+    grasping: bool = False
+    """The first object must be picked up and carried (for the failure classes of an episode)."""
 
     @property
     def n_labels(self) -> int:
@@ -63,16 +65,16 @@ class TaskSpec:
 
 TASKS: dict[str, TaskSpec] = {
     "dial-turn": TaskSpec("dial-turn-v3", ("dial",)),
-    "disassemble": TaskSpec("disassemble-v3", ("RoundNut", "peg")),
+    "disassemble": TaskSpec("disassemble-v3", ("RoundNut", "peg"), grasping=True),
     "coffee-pull": TaskSpec("coffee-pull-v3", ("obj", "coffee_machine"), ("mug_goal",)),
     "soccer": TaskSpec("soccer-v3", ("soccer_ball", "goal_whole")),
     "sweep-into": TaskSpec("sweep-into-v3", ("obj",), ("goal",), fixed=("goal",)),
     "hand-insert": TaskSpec("hand-insert-v3", ("obj",), ("goal",)),
-    "pick-place": TaskSpec("pick-place-v3", ("obj",), ("goal",)),
+    "pick-place": TaskSpec("pick-place-v3", ("obj",), ("goal",), grasping=True),
     "push": TaskSpec("push-v3", ("obj",), ("goal",)),
-    "shelf-place": TaskSpec("shelf-place-v3", ("obj", "shelf")),
-    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object"), ("goal",), fixed=("object",)),
-    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall"), ("goal",), fixed=("wall",)),
+    "shelf-place": TaskSpec("shelf-place-v3", ("obj", "shelf"), grasping=True),
+    "stick-pull": TaskSpec("stick-pull-v3", ("stick", "object"), ("goal",), fixed=("object",), grasping=True),
+    "pick-place-wall": TaskSpec("pick-place-wall-v3", ("obj", "wall"), ("goal",), fixed=("wall",), grasping=True),
 }
 """The paper's 11 MetaWorld tasks by our names. MetaWorld draws a task's goal as a small
 opaque site (a 2 cm sphere); it is rendered, as in DP3's point clouds, and labelled as a task
@@ -323,6 +325,14 @@ class MetaWorldEnv:
         r = (self.data.qpos[self._fingers[0]] - r_lo) / (r_hi - r_lo)
         l_ = (l_hi - self.data.qpos[self._fingers[1]]) / (l_hi - l_lo)
         return float(np.clip((r + l_) / 2, 0.0, 1.0))
+
+    def object_pos(self) -> np.ndarray:
+        """World position of the task's first labelled body (the one a policy acts on)."""
+        return self.data.body(self.spec.objects[0]).xpos.copy()
+
+    @property
+    def grasping(self) -> bool:
+        return self.spec.grasping
 
     def object_positions(self) -> dict[str, np.ndarray]:
         """World positions of the labelled bodies and goal sites, by name."""
