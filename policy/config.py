@@ -143,13 +143,14 @@ class PolicyConfig:
     4 matches what the paper's code really executed."""
     use_delta_yaw: bool = False
     """Append delta yaw as a fifth action column: [dx, dy, dz, gripper, dyaw]."""
-    history_frame: HistoryFrame = "own"
-    """Which reference frame the older observation steps are expressed in. `own`: each step in
-    its own gripper frame (the paper's code), so h's TCP is always 0 and the motion between the
-    steps is invisible; `current`: every step in the current step's frame, so the older h says
-    where the gripper was a step ago (its motion) while the whole observation stays relative to
-    the current gripper (translation-invariant, and the yaw augmentation about it still applies).
-    The same as `own` for the base frame."""
+    history_frame: HistoryFrame = "current"
+    """Which reference frame the older observation steps are expressed in. `current` (the
+    default): every step in the current step's frame, so the older h says where the gripper was
+    a step ago (its motion) while the whole observation stays relative to the current gripper
+    (translation-invariant, and the yaw augmentation about it still applies); GDP3's code keeps
+    this motion too, in its absolute states. `own`: each step in its own gripper frame, so h's TCP
+    is always 0 and the motion between the steps is invisible (checkpoints written before this
+    field existed). The same for the base frame."""
     h_dim: int = 9
     preset: str = "sgd"
     format_version: int = FORMAT_VERSION
@@ -186,6 +187,7 @@ class PolicyConfig:
             )
         try:
             top = {k: v for k, v in data.items() if k not in ("sgp", "model", "diffusion", "augment")}
+            top.setdefault("history_frame", "own")  # what every checkpoint before the field was trained with
             cfg = cls(
                 sgp=_build(SGPConfig, data.get("sgp", {})),
                 model=_build(ModelConfig, data.get("model", {})),

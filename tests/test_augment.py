@@ -139,3 +139,13 @@ def test_config_overrides_are_checked():
                 ["nosection.x=1"], ["sgp=3"]):
         with pytest.raises(ConfigError):
             apply_overrides(make_config(), bad, sections=("sgp", "model", "diffusion", "augment"))
+
+
+def test_a_config_written_before_history_frame_existed_keeps_its_own_frames():
+    from sgdapp.policy.config import PolicyConfig
+    from sgdapp.policy.presets import make_config
+
+    data = make_config().to_dict()
+    assert data["history_frame"] == "current"  # the default for new policies
+    del data["history_frame"]
+    assert PolicyConfig.from_dict(data).history_frame == "own"
