@@ -46,6 +46,7 @@ class ServoLoop:
         self._state: RobotState | None = None
         self._error: BaseException | None = None
         self._stop = threading.Event()
+        self._switch = sys.getswitchinterval()  # restored on exit
         self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
 
     # -- the thread ------------------------------------------------------------------------------

@@ -170,22 +170,6 @@ def in_current_frame(
     return torch.cat([old_p, points[:, -1:]], 1), torch.cat([old_h, h[:, -1:]], 1)
 
 
-def observation_tensors(frames: Frames, obs_index: torch.Tensor | np.ndarray, history_frame: str,
-                        points: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
-    """(points, h) of samples' observation steps, (S, T, N, 3) and (S, T, 9), in the configured
-    history frame. `points=False` skips the clouds (statistics of h only)."""
-    idx = torch.as_tensor(np.asarray(obs_index))
-    h = torch.from_numpy(frames.h)[idx]
-    pts = torch.from_numpy(frames.points)[idx] if points else None
-    if history_frame == "current":
-        rot, org = torch.from_numpy(frames.rotation)[idx], torch.from_numpy(frames.origin)[idx]
-        if pts is None:
-            _, h = in_current_frame(torch.zeros(*h.shape[:2], 0, 3), h, rot, org)
-        else:
-            pts, h = in_current_frame(pts, h, rot, org)
-    return pts, h
-
-
 def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angles: int = 24,
                    history_frame: str = "own") -> Normalizer:
     """Min-max statistics of h and actions over the data *as augmented*.
@@ -193,7 +177,11 @@ def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angle
     A yaw mixes x and y, so statistics of the raw data would squeeze a push along x into a
     tiny y range; sweeping the yaw range makes [-1, 1] cover what training really sees.
     """
-    _, h = observation_tensors(frames, samples.obs_index, history_frame, points=False)  # (S, T, 9)
+    idx = samples.obs_index
+    h = torch.from_numpy(frames.h[idx])  # (S, T, 9)
+    if history_frame == "current":  # no clouds needed for statistics of h: an empty point set
+        _, h = in_current_frame(torch.zeros(*h.shape[:2], 0, 3), h, torch.from_numpy(frames.rotation[idx]),
+                                torch.from_numpy(frames.origin[idx]))
     a = torch.from_numpy(samples.action)
     if aug.yaw:
         lo, hi = aug.yaw_range
