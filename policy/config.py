@@ -99,17 +99,28 @@ class ModelConfig:
 
 @dataclass
 class DiffusionConfig:
-    """Sample-predicting DDPM training and DDIM inference (diffusers schedulers)."""
+    """How the action head generates a chunk: the paper's DDPM/DDIM diffusion, or flow matching.
 
+    `ddim` (the paper): sample-predicting DDPM training and DDIM inference (diffusers schedulers).
+    `flow`: rectified flow from noise to the action chunk (x_t = (1 - t) noise + t action), the
+    network predicting the clean chunk; `inference_steps` Euler steps, and one step is exactly
+    the network's prediction from pure noise, so a chunk costs one U-Net call.
+    """
+
+    head: Literal["ddim", "flow"] = "ddim"
     train_steps: int = 100
+    """DDPM steps; for `flow`, the scale of the time fed to the step embedding (t in [0, 1) times this)."""
     inference_steps: int = 10
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: Literal["sample", "epsilon"] = "sample"
     clip_sample: bool = True
 
     def validate(self) -> None:
+        _check(self.head in ("ddim", "flow"), f"unknown head {self.head!r} (ddim or flow)")
         _check(1 <= self.inference_steps <= self.train_steps, "1 <= inference_steps <= train_steps")
         _check(self.prediction_type in ("sample", "epsilon"), "prediction_type is sample or epsilon")
+        _check(self.head == "ddim" or self.prediction_type == "sample",
+               "the flow head predicts the clean sample (prediction_type=sample)")
 
 
 @dataclass

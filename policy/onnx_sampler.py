@@ -1,4 +1,4 @@
-"""The whole DDIM sampler at batch 1 on a CPU through ONNX Runtime: the inference hot path.
+"""The whole sampler (DDIM or flow) at batch 1 on a CPU through ONNX Runtime: the inference hot path.
 
 Why: `act` runs the U-Net ten times per chunk on one observation. At that size torch spends
 most of a call in per-op overhead and in MKL's matrix kernels, which take a generic path on
@@ -11,10 +11,12 @@ How: one denoising step (U-Net plus DDIM update, with the step's coefficients as
 traced from the loaded weights and becomes the body of a `Loop` over the schedule. Tracing one
 step, not the unrolled chain, keeps the export under a second. The DDIM coefficients are read
 from the diffusers scheduler the model trains with; the finished graph is checked against the
-torch chain (`PointCloudDiffusionNet.ddim`) once when built and is not used if they differ. Everything is
+torch chain (`PointCloudDiffusionNet.chain`) once when built and is not used if they differ. Everything is
 built in memory: nothing is read from or written to disk.
 
-`OnnxSampler` is a drop-in for `PointCloudDiffusionNet.ddim` at batch 1; any other shape, a CUDA tensor, or
+The flow head's Euler steps have the same affine form, so one graph serves both heads.
+
+`OnnxSampler` is a drop-in for `PointCloudDiffusionNet.chain` at batch 1; any other shape, a CUDA tensor, or
 a machine without onnxruntime keeps the torch path (same function, to ~1e-6).
 """
 
@@ -27,14 +29,15 @@ import warnings
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
-from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
+from sgdapp.policy.network.diffusion import PointCloudDiffusionNet, flow_times
 from sgdapp.policy.network.unet import TemporalUNet
 from torch import nn
 
 log = logging.getLogger(__name__)
 
 N_COEF = 5
-"""A DDIM step (eta = 0) is x' = A * clip(u x + v y) + B x + C y for the U-Net output y: (u, v, A, B, C)."""
+"""A sampler step (DDIM with eta = 0, or a flow Euler step) is x' = A * clip(u x + v y) + B x + C y
+for the U-Net output y: (u, v, A, B, C)."""
 
 
 def ddim_coefficients(sched: DDIMScheduler) -> tuple[np.ndarray, float | None]:
@@ -59,6 +62,25 @@ def ddim_coefficients(sched: DDIMScheduler) -> tuple[np.ndarray, float | None]:
             rows.append((1 / sa, -sb / sa, sap, 0.0, sbp))
     clip = float(cfg.clip_sample_range) if cfg.clip_sample else None
     return np.asarray(rows, np.float32), clip
+
+
+def flow_coefficients(steps: int, clip_sample: bool) -> tuple[np.ndarray, float | None]:
+    """(S, 5) coefficients of the flow head's Euler steps: x' = x + w (clip(y) - x), w = dt / (1 - t)."""
+    w = (1.0 / steps) / (1.0 - flow_times(steps).numpy().astype(np.float64))
+    rows = np.stack([np.zeros(steps), np.ones(steps), w, 1.0 - w, np.zeros(steps)], axis=1)
+    return rows.astype(np.float32), (1.0 if clip_sample else None)
+
+
+def step_schedule(model: PointCloudDiffusionNet) -> tuple[torch.Tensor, np.ndarray, float | None]:
+    """(step-embedding values (S,), coefficients (S, 5), clip) of the model's configured head."""
+    d = model.cfg.diffusion
+    if d.head == "flow":
+        coefs, clip = flow_coefficients(d.inference_steps, d.clip_sample)
+        return model.flow_embedding_step(flow_times(d.inference_steps)), coefs, clip
+    sched = model.infer_scheduler
+    sched.set_timesteps(d.inference_steps)
+    coefs, clip = ddim_coefficients(sched)
+    return sched.timesteps, coefs, clip
 
 
 class _StepGraph(nn.Module):
@@ -98,10 +120,8 @@ def _sampler_model(model: PointCloudDiffusionNet):
     from onnx import TensorProto, helper, numpy_helper
 
     cfg, unet = model.cfg, model.unet
-    sched = model.infer_scheduler
-    sched.set_timesteps(cfg.diffusion.inference_steps)
-    coefs, clip = ddim_coefficients(sched)
-    w_cond, t_table = _film_weights(unet, sched.timesteps)
+    timesteps, coefs, clip = step_schedule(model)
+    w_cond, t_table = _film_weights(unet, timesteps)
     n_steps, n_film = t_table.shape
 
     x = torch.zeros(1, cfg.horizon, cfg.action_dim)
@@ -171,7 +191,7 @@ def _sampler_model(model: PointCloudDiffusionNet):
 
 
 class OnnxSampler:
-    """`model.ddim` for noise (1, horizon, action_dim) and a condition (1, C), run by ONNX Runtime."""
+    """`model.chain` for noise (1, horizon, action_dim) and a condition (1, C), run by ONNX Runtime."""
 
     def __init__(self, model: PointCloudDiffusionNet, threads: int = 1, tolerance: float = 1e-4):
         import onnxruntime as ort
@@ -183,11 +203,11 @@ class OnnxSampler:
         opts.log_severity_level = 3
         self.session = ort.InferenceSession(_sampler_model(model), opts, providers=["CPUExecutionProvider"])
         self.shapes = ((1, model.cfg.horizon, model.cfg.action_dim), (1, model.cond_dim))
-        self.torch_ddim = model.ddim
+        self.torch_chain = model.chain
         # A graph that disagrees with the torch chain (a diffusers or exporter change) is never used.
         gen = torch.Generator().manual_seed(0)
         noise, cond = torch.randn(self.shapes[0], generator=gen), torch.randn(self.shapes[1], generator=gen)
-        err = float((self._run(noise, cond) - model.ddim(noise, cond)).abs().max())
+        err = float((self._run(noise, cond) - model.chain(noise, cond)).abs().max())
         if not err <= tolerance:
             raise RuntimeError(f"the ONNX sampler differs from the torch chain by {err:.2g}")
 
@@ -197,7 +217,7 @@ class OnnxSampler:
 
     def __call__(self, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         if (tuple(noise.shape), tuple(cond.shape)) != self.shapes or noise.device.type != "cpu":
-            return self.torch_ddim(noise, cond)
+            return self.torch_chain(noise, cond)
         return self._run(noise, cond)
 
 
@@ -208,5 +228,5 @@ def onnx_sampler(model: PointCloudDiffusionNet, threads: int = 1) -> OnnxSampler
     except ImportError:
         log.info("onnxruntime is not installed; the sampler runs in torch")
     except Exception as exc:  # an exporter or runtime that cannot take this graph: torch still can
-        log.warning("the ONNX DDIM sampler is not available (%s); it runs in torch", exc)
+        log.warning("the ONNX sampler is not available (%s); it runs in torch", exc)
     return None

@@ -1,7 +1,7 @@
 """Named configs: the paper's method, the DP3 baseline and the single ablations, and model sizes.
 
-A method preset changes only SGP frame/sampling and augmentation; a size changes only the
-network and the point count. Both are plain field values applied to a `PolicyConfig`.
+A method preset changes only SGP frame/sampling, augmentation and the action head; a size
+changes only the network and the point count. Both are plain field values applied to a `PolicyConfig`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,15 @@ METHOD_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "no-cat": {"sgp": {"frame": "gripper", "sampling": "uniform"}, "augment": {"yaw": True}},
     "base-frame": {"sgp": {"frame": "base", "sampling": "category"}, "augment": {"yaw": True}},
     "no-aug": {"sgp": {"frame": "gripper", "sampling": "category"}, "augment": {"yaw": False}},
+    "sgd-flow": {
+        "sgp": {"frame": "gripper", "sampling": "category"},
+        "augment": {"yaw": True},
+        "diffusion": {"head": "flow", "inference_steps": 1},
+    },
 }
-"""The paper (`sgd`), the DP3 baseline and the paper's single ablations."""
+"""The paper (`sgd`), the DP3 baseline, the paper's single ablations, and `sgd-flow`: the
+paper's perception and augmentation with a one-step flow-matching head (one U-Net call per
+chunk instead of ten; the paper's `sgd` keeps its DDIM head)."""
 
 SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "small": {

@@ -154,6 +154,51 @@ def test_onnx_sampler_is_the_torch_chain_and_falls_back_off_its_shape():
     torch.testing.assert_close(fast(noise2, cond2), m.ddim(noise2, cond2), rtol=0, atol=0)
 
 
+def test_flow_chain_lands_on_the_predicted_chunk():
+    """The flow head's Euler chain: one step is the U-Net's clipped prediction from pure noise at
+    the noise-level embedding of t = 0; with more steps, the last step still lands on a prediction."""
+    cfg = tiny("sgd-flow")
+    m = PointCloudDiffusionNet(cfg).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    gen = torch.Generator().manual_seed(0)
+    cond, noise = torch.randn(2, m.cond_dim, generator=gen), torch.randn(2, 4, 4, generator=gen)
+    t0 = torch.full((2,), float(cfg.diffusion.train_steps))
+    one = m.chain(noise, cond)
+    torch.testing.assert_close(one, m.unet(noise, t0, cond).clamp(-1, 1))
+    cfg.diffusion.inference_steps = 4
+    x = m.chain(noise, cond)
+    assert x.abs().max() <= 1.0 and not torch.allclose(x, one)
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_onnx_sampler_runs_the_flow_head(steps):
+    pytest.importorskip("onnxruntime")
+    from sgdapp.policy.onnx_sampler import OnnxSampler
+
+    cfg = tiny("sgd-flow")
+    cfg.diffusion.inference_steps = steps
+    m = PointCloudDiffusionNet(cfg).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    fast = OnnxSampler(m)
+    gen = torch.Generator().manual_seed(5)
+    cond, noise = 2 * torch.randn(1, m.cond_dim, generator=gen), torch.randn(1, 4, 4, generator=gen)
+    torch.testing.assert_close(fast(noise, cond), m.chain(noise, cond), rtol=1e-5, atol=1e-5)
+
+
+def test_flow_head_needs_sample_prediction():
+    cfg = tiny("sgd-flow")
+    cfg.diffusion.prediction_type = "epsilon"
+    with pytest.raises(ConfigError, match="flow head"):
+        cfg.validate()
+    cfg.diffusion.prediction_type, cfg.diffusion.head = "sample", "consistency"
+    with pytest.raises(ConfigError, match="unknown head"):
+        cfg.validate()
+
+
 def test_onnx_sampler_that_disagrees_with_torch_is_not_used(monkeypatch):
     """A graph off the torch chain (here: wrong DDIM coefficients) is refused when built; torch stays."""
     pytest.importorskip("onnxruntime")
@@ -216,7 +261,8 @@ def test_presets_differ_exactly_where_they_should():
     assert diff("no-cat") == {"sgp.sampling": "uniform"}
     assert diff("base-frame") == {"sgp.frame": "base"}
     assert diff("no-aug") == {"augment.yaw": False}
-    assert set(METHOD_PRESETS) == {"sgd", "dp3", "no-cat", "base-frame", "no-aug"}
+    assert diff("sgd-flow") == {"diffusion.head": "flow", "diffusion.inference_steps": 1}
+    assert set(METHOD_PRESETS) == {"sgd", "dp3", "no-cat", "base-frame", "no-aug", "sgd-flow"}
     paper = make_config("sgd", size="paper")
     assert paper.model.down_dims == (512, 1024, 2048) and paper.sgp.n_points == 1024
     assert set(SIZES) >= {"small", "paper"}

@@ -39,6 +39,26 @@ def test_overfits_one_short_demo(tmp_path):
     assert first / last >= 10, (first, last)
 
 
+def test_flow_head_learns_the_demo_actions_in_one_step(tmp_path):
+    """The one-step flow head (sgd-flow), trained on one demo, predicts that demo's action chunks
+    from pure noise in one U-Net call: much closer than the best constant guess, the data mean."""
+    cfg = small_cfg("sgd-flow", n_points=128)
+    cfg.augment.yaw = False
+    frames = build_frames([reach_episode(0, steps=20)], cfg)
+    train = TrainConfig(steps=300, batch_size=20, lr=1e-3, warmup_steps=20, checkpoint_every=0, device="cpu")
+    tr = Trainer(cfg, train, frames, make_samples(frames, cfg), tmp_path)
+    tr.run()
+    tr.model.eval()
+    idx = torch.arange(tr.n_samples)
+    pts, lab, h, act = tr.batch_tensors(idx)
+    with torch.no_grad():
+        cond = tr.model.condition(pts, lab, h)
+        pred = tr.model.sample(cond, torch.Generator().manual_seed(1))
+    err = (pred - act).abs().mean()
+    constant = (act - act.mean(dim=(0, 1), keepdim=True)).abs().mean()
+    assert err < 0.35 * constant, (float(err), float(constant))
+
+
 def make_trainer(tmp_path, steps, seed=0, ckpt_every=0):
     cfg = small_cfg()
     frames = build_frames([reach_episode(i, steps=10) for i in range(2)], cfg, seed=seed)

@@ -1,7 +1,9 @@
-"""SGD: observation encoders + FiLM temporal U-Net, trained as a sample-predicting diffusion model.
+"""SGD: observation encoders + FiLM temporal U-Net, trained as a sample-predicting generative head.
 
-The noise schedules come from `diffusers` (DDPM for training, DDIM for inference); this
-module only wires them to the network.
+Two heads share the network. `ddim` (the paper's): the noise schedules come from `diffusers`
+(DDPM for training, DDIM for inference) and this module only wires them to the network.
+`flow`: rectified flow matching, whose one-step sampler is a single U-Net call (see
+`DiffusionConfig`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,12 @@ from sgdapp.policy.network.unet import TemporalUNet
 from torch import nn
 
 Sampler = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-"""(initial noise (B, H, D), condition (B, C)) -> normalised actions (B, H, D): `PointCloudDiffusionNet.ddim`."""
+"""(initial noise (B, H, D), condition (B, C)) -> normalised actions (B, H, D): `PointCloudDiffusionNet.chain`."""
+
+
+def flow_times(steps: int) -> torch.Tensor:
+    """The Euler grid of the flow sampler: t_i = i / steps, i = 0..steps-1 (t = 0 is pure noise)."""
+    return torch.arange(steps, dtype=torch.float32) / steps
 
 
 def _scheduler_kwargs(cfg: PolicyConfig) -> dict:
@@ -55,6 +62,11 @@ class PointCloudDiffusionNet(nn.Module):
         feat = torch.cat([self.points(points, labels), self.h(h)], dim=-1)
         return feat.reshape(b, -1)
 
+    def flow_embedding_step(self, t: torch.Tensor) -> torch.Tensor:
+        """Flow time t in [0, 1] -> the value fed to the step embedding: the noise level
+        (1 - t) on the DDPM step scale, so 'more noise' reads the same way for both heads."""
+        return (1.0 - t) * self.cfg.diffusion.train_steps
+
     def loss(
         self,
         points: torch.Tensor,
@@ -63,10 +75,17 @@ class PointCloudDiffusionNet(nn.Module):
         action: torch.Tensor,
         generator: torch.Generator,
     ) -> torch.Tensor:
-        """Denoising loss (MSE on the sample or the noise, per cfg) of a normalised batch."""
+        """The head's training loss on a normalised batch: MSE on the predicted clean chunk (or,
+        for `ddim` with prediction_type=epsilon, on the noise)."""
         b, dev = action.shape[0], action.device
         cond = self.condition(points, labels, h)
         noise = torch.randn(action.shape, generator=generator, device=generator.device).to(dev)
+        if self.cfg.diffusion.head == "flow":
+            t = torch.rand(b, generator=generator, device=generator.device).to(dev)
+            tb = t[:, None, None]
+            noisy = (1.0 - tb) * noise + tb * action
+            pred = self.unet(noisy, self.flow_embedding_step(t), cond)
+            return torch.mean((pred - action) ** 2)
         steps = torch.randint(0, self.cfg.diffusion.train_steps, (b,), generator=generator, device=generator.device)
         steps = steps.to(dev)
         noisy = self.train_scheduler.add_noise(action, noise, steps)
@@ -76,13 +95,18 @@ class PointCloudDiffusionNet(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator, sampler: Sampler | None = None) -> torch.Tensor:
-        """DDIM sampling from noise (drawn from `generator`) -> normalised actions (B, H, D).
+        """Sampling from noise (drawn from `generator`) -> normalised actions (B, H, D).
 
-        `sampler` replaces `self.ddim` (same function; e.g. policy/onnx_sampler.py's faster one).
+        `sampler` replaces `self.chain` (same function; e.g. policy/onnx_sampler.py's faster one).
         """
         shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
         noise = torch.randn(shape, generator=generator, device=generator.device).to(cond.device)
-        return (sampler or self.ddim)(noise, cond)
+        return (sampler or self.chain)(noise, cond)
+
+    @torch.no_grad()
+    def chain(self, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The configured head's sampling chain from given noise (`ddim` or `flow`)."""
+        return self.flow(noise, cond) if self.cfg.diffusion.head == "flow" else self.ddim(noise, cond)
 
     @torch.no_grad()
     def ddim(self, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -93,6 +117,22 @@ class PointCloudDiffusionNet(nn.Module):
         x = noise
         for t, film in zip(sched.timesteps, films, strict=True):
             x = sched.step(self.unet.denoise(x, film), t, x).prev_sample
+        return x
+
+    @torch.no_grad()
+    def flow(self, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Euler integration of the flow from noise (t = 0) to the chunk (t = 1). Each step moves
+        x toward the predicted (clipped) chunk p by dt / (1 - t), so the last step lands on p."""
+        steps = self.cfg.diffusion.inference_steps
+        times = flow_times(steps)
+        films = self.unet.film_table(self.flow_embedding_step(times).to(cond.device), cond)
+        x = noise
+        for t, film in zip(times.tolist(), films, strict=True):
+            pred = self.unet.denoise(x, film)
+            if self.cfg.diffusion.clip_sample:
+                pred = pred.clamp(-1.0, 1.0)
+            w = (1.0 / steps) / (1.0 - t)
+            x = x + w * (pred - x)
         return x
 
 
