@@ -5,6 +5,12 @@ demo is exactly what a policy must reproduce. Motions are speed-limited with a b
 profile near each waypoint (smooth in position and bounded in speed), the gripper is given
 time to close before a lift, and pushing re-aims every step at the line from the object to
 its goal, which makes the experts robust over the enlarged (k = 6) regions.
+
+Approaches move horizontally and vertically each at its own speed limit (`Expert._approach`),
+as a person teleoperating does: down to a hover height, over the object, then down onto it.
+On a straight line instead, the descent rate depends on how far away the object started, and
+a policy that learned it from the demonstrated region reaches the table short of an object
+that starts farther out: 13 of 17 failures at k = 6 closed on nothing 2-6 cm short.
 """
 
 from __future__ import annotations
@@ -55,6 +61,16 @@ class Expert:
         self.gripper = gripper
         return Action(move_towards(tcp, target, self.dt, self.limits), gripper, source="expert")
 
+    def _approach(self, tcp: np.ndarray, target: np.ndarray, gripper: float) -> Action:
+        """Towards `target` with the horizontal and the vertical motion limited apart, so each
+        arrives on its own schedule: how fast the arm descends never depends on how far the
+        target is horizontally."""
+        self.gripper = gripper
+        delta = np.zeros(3)
+        delta[:2] = move_towards(tcp[:2], target[:2], self.dt, self.limits)
+        delta[2:] = move_towards(tcp[2:], target[2:], self.dt, self.limits)
+        return Action(delta, gripper, source="expert")
+
     def _reached(self, tcp: np.ndarray, target: np.ndarray, tol: float | None = None) -> bool:
         return float(np.linalg.norm(np.asarray(target) - tcp)) < (tol or self.limits.tolerance)
 
@@ -84,7 +100,7 @@ class PickPlaceExpert(Expert):
         if p == 0:  # approach above the cube
             if self._reached(tcp[:2], above_obj[:2], 0.004) and tcp[2] < self.lift_height + 0.05:
                 self.phase = 1
-            return self._action(tcp, above_obj, 0.0)
+            return self._approach(tcp, above_obj, 0.0)
         if p == 1:  # descend, re-centring on the cube
             if self._reached(tcp, at_obj, 0.004):
                 self.phase, self.wait = 2, 0
@@ -149,7 +165,7 @@ class PushExpert(Expert):
             target = np.array([behind[0], behind[1], self.approach_height])
             if self._reached(tcp[:2], target[:2], 0.008):
                 self.phase = 1
-            return self._action(tcp, target, 1.0)
+            return self._approach(tcp, target, 1.0)
         if p == 1:  # down to pushing height
             target = np.array([behind[0], behind[1], self.push_height])
             if self._reached(tcp, target, 0.008):

@@ -1,8 +1,10 @@
 """The motion path's speed-ups change nothing: the same trajectories, the same IK answers.
 
-`tests/data/expert_tcp_reference.npz` holds the per-step TCP poses of two expert episodes
-recorded with the code before the per-cycle IK, streamer and servo were made cheaper (commit
-e46fa83). The faster code reproduces them bit for bit on the machine they were recorded on;
+`tests/data/expert_tcp_reference.npz` holds the per-step TCP poses of two expert episodes. They
+were first recorded with the code before the per-cycle IK, streamer and servo were made cheaper
+(commit e46fa83), and re-recorded once, with the motion path unchanged, when the experts' approach
+moved the horizontal and the vertical apart (2026-12-17). The code reproduces them bit for bit on
+the machine they were recorded on;
 the test allows 0.5 mm and 1e-4 in the rotation so that another CPU's floating point (a
 different BLAS) does not fail it.
 """
