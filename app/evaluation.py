@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import platform
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -93,6 +94,9 @@ class EvalReport:
     checkpoint: str | None = None
     failures: dict[str, int] = field(default_factory=dict)
     """Failed episodes per failure class (app.failures), where the env knows the task's state."""
+    errors: int = 0
+    """Episodes that ended on an error (a fault or an exception), not on the task's own outcome:
+    such a run measured the software, not the policy, and the command exits non-zero on it."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -160,7 +164,8 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
                       wall_s=time.perf_counter() - t0,
                       max_steps=settings.loop.max_steps if settings.loop.max_steps is not None else env.max_steps,
                       gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint,
-                      failures=count_failures([r.failure for r in reports]))
+                      failures=count_failures([r.failure for r in reports]),
+                      errors=sum(r.error is not None for r in reports))
 
 
 def standin_env(settings: EvalSettings) -> SimEnv:
@@ -170,6 +175,17 @@ def standin_env(settings: EvalSettings) -> SimEnv:
     return SimEnv(settings.task, SimConfig(width=settings.width, height=settings.height,
                                            region_scale=settings.region_scale, camera_offset=settings.camera_offset,
                                            calibrated=settings.calibrated))
+
+
+def errors_exit(report: EvalReport) -> int:
+    """The exit status of an eval command: 0 when every episode ran to its own outcome, 1 when
+    some ended on errors (the report is written either way); the reason goes to stderr."""
+    if not report.errors:
+        return 0
+    first = next((r["error"] for r in report.per_episode if r.get("error")), "")
+    print(f"error: {report.errors} of {report.episodes} episodes ended on an error, not a task outcome "
+          f"(first: {first})", file=sys.stderr)
+    return 1
 
 
 def save_report(report: EvalReport, path: Path) -> None:

@@ -233,3 +233,35 @@ def test_uncalibrated_without_a_camera_offset_is_refused(tmp_path, capsys):
 
     assert main(["eval", "--ckpt", str(tmp_path), "--task", "push", "--uncalibrated"]) == 2
     assert "--uncalibrated needs a --camera-offset" in capsys.readouterr().err
+
+
+class FaultyPolicy(ZeroPolicy):
+    """A software fault in the policy, as a corrupt checkpoint or a bug gives: not a task failure."""
+
+    def act(self, history):
+        raise RuntimeError("kernel exploded")
+
+
+def test_eval_exits_non_zero_when_episodes_end_on_errors_and_still_writes_the_report(tmp_path, capsys, monkeypatch):
+    import json
+
+    import sgdapp.app.rollout as rollout
+    from sgdapp.app.cli import main
+
+    monkeypatch.setattr(rollout, "load_policy", lambda *a, **kw: FaultyPolicy())
+    monkeypatch.setattr("sgdapp.app.provenance.trained_tasks", lambda ckpt: [])  # no weights needed
+    ckpt, out = tmp_path / "ckpt", tmp_path / "report.json"
+    ckpt.mkdir()
+    assert main(["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "2", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "2 of 2 episodes ended on an error" in err and "kernel exploded" in err
+    rep = json.loads(out.read_text())
+    assert rep["errors"] == 2 and rep["successes"] == 0
+    assert all(e["error"] == "RuntimeError: kernel exploded" for e in rep["per_episode"])
+
+
+def test_a_task_failure_is_not_an_error():
+    report = evaluate_standin(ZeroPolicy(), EvalSettings(task="push", episodes=1, width=96, height=72))
+    from sgdapp.app.evaluation import errors_exit
+
+    assert report.errors == 0 and report.successes == 0 and errors_exit(report) == 0

@@ -476,3 +476,26 @@ def test_the_report_keeps_budgets_apart_and_pairs_the_means(bench):
     assert "Budget 1500 x 64 --lr 5e-4:" in md and "Budget 3000 x 64 --lr 5e-4:" in md
     assert "- sgd: mean 65.0% over 2 of 11 tasks (paper: 97.6% over all 11)." in md
     assert "- dp3-crop-px1: mean 40.0% over 1 of 11 tasks; on those 1 sgd has 80.0% against 40.0%" in md
+
+
+def test_metaworld_eval_exits_non_zero_on_episode_errors(tmp_path, capsys, monkeypatch):
+    import sgdapp.app.metaworld_run as run
+    from sgdapp.app.cli import main
+
+    class Faulty:
+        n_obs_steps = 1
+
+        def reset(self):
+            pass
+
+        def act(self, history):
+            raise RuntimeError("kernel exploded")
+
+    monkeypatch.setattr(run, "load_policy", lambda *a, **kw: Faulty())
+    monkeypatch.setattr("sgdapp.app.provenance.trained_tasks", lambda ckpt: [])  # no weights needed
+    ckpt, out = tmp_path / "ckpt", tmp_path / "report.json"
+    ckpt.mkdir()
+    assert main(["metaworld", "eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1",
+                 "--out", str(out)]) == 1
+    assert "1 of 1 episodes ended on an error" in capsys.readouterr().err
+    assert json.loads(out.read_text())["errors"] == 1

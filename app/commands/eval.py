@@ -43,7 +43,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     ensure_gl_backend()
     try:
-        from sgdapp.app.evaluation import EvalSettings, evaluate, save_report, standin_env
+        from sgdapp.app.evaluation import EvalSettings, errors_exit, evaluate, save_report, standin_env
         from sgdapp.app.rollout import load_policy
         from sgdapp.sim.tasks import TASKS
     except (ImportError, RuntimeError) as exc:
@@ -97,4 +97,4 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print("failures: " + ", ".join(f"{name} {n}" for name, n in report.failures.items()))
         if args.record is not None:
             print(f"episodes logged in {args.record}")
-    return 0
+    return errors_exit(report)

@@ -106,4 +106,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
           f"{100 * rep.ci95_low:.0f}-{100 * rep.ci95_high:.0f}%), k={rep.region_scale:g}, {rep.wall_s:.0f} s")
     if rep.failures:
         print("failures: " + ", ".join(f"{name} {n}" for name, n in rep.failures.items()))
-    return 0
+    from sgdapp.app.evaluation import errors_exit
+
+    return errors_exit(rep)
