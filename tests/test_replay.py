@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -88,8 +89,10 @@ def test_serve_binds_loopback_only(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    tmp = tmp_path / "tmp"  # the command's temporary folder, to see what it leaves behind
+    tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "sgdapp.app.cli", "replay", str(ep), "--serve", "--port", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "TMPDIR": str(tmp)})
     try:
         addrs: set[str] = set()
         deadline = time.monotonic() + 60
@@ -98,12 +101,14 @@ def test_serve_binds_loopback_only(tmp_path):
             addrs = _listening_addresses(port)
         assert addrs, f"nothing listened on port {port}: {proc.stderr.read() if proc.poll() is not None else ''}"
         assert addrs <= {"127.0.0.1", "::1", "::ffff:127.0.0.1"}, addrs
+        assert list(tmp.glob("sgdapp-replay-*/*.rrd")), "the recording is not in the temporary folder"
         proc.terminate()  # stopping the command stops the server it started
         assert proc.wait(timeout=20) is not None
         deadline = time.monotonic() + 20
         while _listening_addresses(port) and time.monotonic() < deadline:
             time.sleep(0.2)
         assert not _listening_addresses(port), "the rerun server outlived `sgdapp replay --serve`"
+        assert not list(tmp.iterdir()), f"left behind: {list(tmp.rglob('*'))}"
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -49,30 +49,49 @@ def _episodes(target: Path, include_all: bool) -> list[tuple[str, Path]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sgdapp.recorder.reader import EpisodeError
-    from sgdapp.recorder.replay import ReplayConfig, save_rrd
-
     if args.point_stride < 1:
         raise CliError("--point-stride must be at least 1")
     episodes = _episodes(args.target, args.all)
     if args.save is not None:
-        out = args.save
-    else:
-        out = Path(tempfile.mkdtemp(prefix="sgdapp-replay-")) / f"{args.target.stem or 'replay'}.rrd"
+        return _save(episodes, args.save, args.point_stride)
+    # --spawn / --serve: the recording is only the viewer's input, so it lives in a temporary
+    # folder that goes when the viewer or server stops (a dataset's recording is tens of MB).
+    previous = {sig: signal.signal(sig, _exit_on_signal) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
-        counts = save_rrd(episodes, out, config=ReplayConfig(point_stride=args.point_stride))
-    except EpisodeError as exc:
-        raise CliError(str(exc)) from exc
-    frames = sum(counts.values())
-    print(f"logged {len(counts)} episode(s), {frames} frames -> {out}", file=sys.stderr)
-    if args.save is not None:
-        return 0
+        with tempfile.TemporaryDirectory(prefix="sgdapp-replay-") as tmp:
+            return _view(episodes, Path(tmp), args)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _exit_on_signal(signum: int, _frame: object) -> None:
+    """Stopped while writing the recording: unwind, so the temporary folder is removed."""
+    raise SystemExit(128 + signum)
+
+
+def _view(episodes: list[tuple[str, Path]], tmp: Path, args: argparse.Namespace) -> int:
+    out = tmp / f"{args.target.stem or 'replay'}.rrd"
+    _save(episodes, out, args.point_stride)
     cmd = [_rerun_binary(), "--bind", "127.0.0.1", "--port", str(args.port)]
     if args.serve:
         cmd.append("--serve-grpc")
         print(f"serving on rerun+http://127.0.0.1:{args.port}/proxy (Ctrl-C to stop)", file=sys.stderr)
     cmd.append(str(out))
     return _run_child(cmd)
+
+
+def _save(episodes: list[tuple[str, Path]], out: Path, point_stride: int) -> int:
+    from sgdapp.recorder.reader import EpisodeError
+    from sgdapp.recorder.replay import ReplayConfig, save_rrd
+
+    try:
+        counts = save_rrd(episodes, out, config=ReplayConfig(point_stride=point_stride))
+    except EpisodeError as exc:
+        raise CliError(str(exc)) from exc
+    frames = sum(counts.values())
+    print(f"logged {len(counts)} episode(s), {frames} frames -> {out}", file=sys.stderr)
+    return 0
 
 
 def _rerun_binary() -> str:
