@@ -87,7 +87,7 @@ def _cond_dim(cfg) -> int:
     return cfg.n_obs_steps * (cfg.model.encoder_out + cfg.model.h_dims[-1])
 
 
-def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
+def _infer_case(size: str, points: int, reps: int, threads: int, preset: str, q) -> None:
     import numpy as np
     import torch
     from sgdapp.policy.inference import Policy
@@ -98,7 +98,7 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     from sgdapp.policy.synthetic import camera, gripper_h, render
 
     torch.set_num_threads(threads)
-    cfg = make_config("sgd", size)
+    cfg = make_config(preset, size)
     cfg.sgp.n_points, cfg.sgp.n_objects = points, 1
     K, T = camera(w=320, hgt=240, f=280.0)
     tcp = np.array([0.02, 0.01, 0.3])
@@ -107,7 +107,7 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     norm = Normalizer(MinMax(-np.ones(9, np.float32), np.ones(9, np.float32)),
                       MinMax(-np.ones(4, np.float32), np.ones(4, np.float32)))
     model = PointCloudDiffusionNet(cfg)
-    policy = Policy(cfg, model, norm, torch.device("cpu"))  # the DDIM chain through ONNX Runtime where present
+    policy = Policy(cfg, model, norm, torch.device("cpu"))  # the sampling chain through ONNX Runtime where present
     plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the same chain in torch
     lat, lat_torch, cpu, cpu_torch = [], [], [], []
     for _ in range(reps):  # interleaved, so load changes hit both alike
@@ -121,7 +121,8 @@ def _infer_case(size: str, points: int, reps: int, threads: int, q) -> None:
     fps = _timed(lambda: observation_cloud(depth, labels, K, T, obs["h"], cfg.sgp, rng), reps, warmup=2)
     lat_sorted = sorted(lat)
     q.put({
-        "kind": "infer", "size": size, "points": points, "threads": threads,
+        "kind": "infer", "size": size, "points": points, "threads": threads, "preset": preset,
+        "head": cfg.diffusion.head, "sampler_steps": cfg.diffusion.inference_steps,
         "act_median_ms": 1000 * statistics.median(lat), "act_p95_ms": 1000 * lat_sorted[int(0.95 * (len(lat) - 1))],
         "onnx": policy.sampler is not None, "act_torch_median_ms": 1000 * statistics.median(lat_torch),
         "act_cpu_median_ms": 1000 * statistics.median(cpu),
@@ -147,6 +148,9 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="training threads")
+    ap.add_argument("--presets", default="sgd,sgd-flow",
+                    help="presets whose act latency is measured (sgd: the paper's 10-step DDIM head; "
+                         "sgd-flow: the one-step flow head)")
     ap.add_argument("--quick", action="store_true", help="small size only, 5 repetitions")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -156,8 +160,9 @@ def main() -> None:
     rows = []
     for size in sizes:
         rows.append(_run(_train_case, size, args.batch, args.points, reps, args.threads))
-        for th in sorted({1, args.threads}):
-            rows.append(_run(_infer_case, size, args.points, reps * 4, th))
+        for preset in args.presets.split(","):
+            for th in sorted({1, args.threads}):
+                rows.append(_run(_infer_case, size, args.points, reps * 4, th, preset))
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     if args.json:
         print(json.dumps(rows, indent=2))
@@ -173,14 +178,15 @@ def main() -> None:
                   f"{ms['step_median_s']:7.0f}ms {ms['step_min_s']:7.0f}ms {ms['step_cpu_min_s']:6.0f}ms "
                   f"{1 / r['step_median_s']:8.2f} {ms['winners_min_s']:6.0f}ms {ms['unet_fwd_bwd_min_s']:5.0f}ms "
                   f"{r['peak_rss_MB']:7.0f}MB")
-    print("\ninference (act: 2 observations -> SGP -> 10 DDIM steps, batch 1; SGP on 240x320)")
-    print("act: the DDIM chain through ONNX Runtime (onnx = yes) as deployed; torch: the same model in torch;")
+    print("\ninference (act: 2 observations -> SGP -> the head's sampling steps, batch 1; SGP on 240x320)")
+    print("act: the sampling chain through ONNX Runtime (onnx = yes) as deployed; torch: the same model in torch;")
     print("wall and CPU-time medians (with one thread, CPU time is the load-robust cost)")
-    print(f"{'size':6} {'points':>6} {'thr':>3} {'onnx':>4} {'act med':>8} {'act p95':>8} {'act cpu':>8} "
+    print(f"{'size':6} {'head':>9} {'points':>6} {'thr':>3} {'onnx':>4} {'act med':>8} {'act p95':>8} {'act cpu':>8} "
           f"{'torch med':>9} {'torch cpu':>9} {'ratio':>6} {'SGP cat':>8} {'SGP fps':>8}")
     for r in rows:
         if r["kind"] == "infer":
-            print(f"{r['size']:6} {r['points']:6d} {r['threads']:3d} {'yes' if r['onnx'] else 'no':>4} "
+            head = f"{r['head']}x{r['sampler_steps']}"
+            print(f"{r['size']:6} {head:>9} {r['points']:6d} {r['threads']:3d} {'yes' if r['onnx'] else 'no':>4} "
                   f"{r['act_median_ms']:6.1f}ms {r['act_p95_ms']:6.1f}ms {r['act_cpu_median_ms']:6.1f}ms "
                   f"{r['act_torch_median_ms']:7.1f}ms {r['act_torch_cpu_median_ms']:7.1f}ms "
                   f"{r['act_torch_median_ms'] / r['act_median_ms']:5.2f}x "
