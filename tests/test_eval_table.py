@@ -27,12 +27,31 @@ def test_rows_are_read_from_the_reports(tmp_path):
     out = subprocess.run([sys.executable, str(SCRIPT), f"new={a}", f"old={b}", "--out", str(tmp_path / "t.md")],
                          capture_output=True, text=True, check=True).stdout
     lines = out.splitlines()
-    assert lines[2] == "| new | pick-place | 6 | - | 11 | 24/30 = 80% | 63-90 | never_closed 4, dropped 2 |"
+    assert lines[2] == "| new | pick-place | 6 | - | 11 | 24/30 = 80% | 63-90 | - | never_closed 4, dropped 2 |"
     assert lines[3].startswith("| old | pick-place | 1 | 0,0,0,0,0,15 (uncalibrated) | 0 |")
-    assert lines[3].endswith("| - |")
+    assert lines[3].endswith("| - | - |")
     assert (tmp_path / "t.md").read_text() == out
 
 
 def test_a_missing_report_is_a_usage_error(tmp_path):
     r = subprocess.run([sys.executable, str(SCRIPT), f"x={tmp_path / 'none.json'}"], capture_output=True, text=True)
     assert r.returncode == 2 and "cannot read" in r.stderr
+
+
+def test_reports_of_one_label_are_pooled_with_each_training_seed_shown(tmp_path):
+    paths = []
+    for i, (wins, fails) in enumerate([(24, {"dropped": 6}), (30, {}), (27, {"dropped": 1, "never_closed": 2})]):
+        paths.append(tmp_path / f"s{i}.json")
+        paths[-1].write_text(json.dumps(report(successes=wins, success_rate=wins / 30, failures=fails)))
+    out = subprocess.run([sys.executable, str(SCRIPT), *(f"sgd={p}" for p in paths)],
+                         capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[2] == ("| sgd | pick-place | 6 | - | 11 | 81/90 = 90% | 82-95 | 24/30, 30/30, 27/30 | "
+                                   "dropped 7, never_closed 2 |")
+
+
+def test_pooling_reports_of_different_scenes_is_refused(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(report()))
+    b.write_text(json.dumps(report(seeds=eval_seeds(12, 30))))
+    r = subprocess.run([sys.executable, str(SCRIPT), f"x={a}", f"x={b}"], capture_output=True, text=True)
+    assert r.returncode == 2 and "not scored on the same scenes" in r.stderr
