@@ -42,12 +42,20 @@ class PolicyAdapter:
     def __init__(self, policy: Any) -> None:
         self.policy = policy
         self.n_obs_steps = int(policy.cfg.n_obs_steps)
+        self._arrays: dict[int, tuple[Observation, dict[str, np.ndarray | None]]] = {}
 
     def reset(self) -> None:
         self.policy.reset()
+        self._arrays = {}
 
     def act(self, history: list[Observation]) -> list[Action]:
-        chunk = np.asarray(self.policy.act([observation_arrays(o) for o in history]), dtype=np.float64)
+        # The same (frozen) Observation gets the same arrays object back, so the policy reuses
+        # the cloud it built for it at the previous call instead of building it again.
+        previous, self._arrays = self._arrays, {}
+        for o in history:
+            hit = self._arrays.get(id(o)) or previous.get(id(o))
+            self._arrays[id(o)] = hit if hit is not None and hit[0] is o else (o, observation_arrays(o))
+        chunk = np.asarray(self.policy.act([self._arrays[id(o)][1] for o in history]), dtype=np.float64)
         if chunk.ndim != 2 or chunk.shape[1] < 4 or not np.all(np.isfinite(chunk)):
             raise ValueError(f"policy chunk has shape {chunk.shape} or is not finite")
         return [Action(row[:3].copy(), float(row[3]), float(row[4]) if len(row) > 4 else 0.0, "policy")

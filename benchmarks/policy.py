@@ -110,10 +110,17 @@ def _infer_case(size: str, points: int, reps: int, threads: int, preset: str, q)
     policy = Policy(cfg, model, norm, torch.device("cpu"))  # the sampling chain through ONNX Runtime where present
     plain = Policy(cfg, model, norm, torch.device("cpu"), fast_cpu=False)  # the same chain in torch
     lat, lat_torch, cpu, cpu_torch = [], [], [], []
+
+    def step(p: Policy, history: list) -> None:
+        """One control-loop call: a new observation (a new object) arrives, the last one ages."""
+        history[:] = [history[-1], dict(obs)]
+        p.act(history)
+
+    hist, hist_torch = [obs, obs], [obs, obs]
     for _ in range(reps):  # interleaved, so load changes hit both alike
-        lat += _timed(lambda: policy.act([obs, obs]), 1, warmup=0 if lat else 3)
+        lat += _timed(lambda: step(policy, hist), 1, warmup=0 if lat else 3)
         cpu += CPU_TIMES
-        lat_torch += _timed(lambda: plain.act([obs, obs]), 1, warmup=0 if lat_torch else 3)
+        lat_torch += _timed(lambda: step(plain, hist_torch), 1, warmup=0 if lat_torch else 3)
         cpu_torch += CPU_TIMES
     rng = np.random.default_rng(0)
     sgp = _timed(lambda: observation_cloud(depth, labels, K, T, obs["h"], cfg.sgp, rng), reps * 3, warmup=3)

@@ -23,7 +23,9 @@ from sgdapp.policy.sgp import Cloud, observation_cloud
 from sgdapp.policy.train import resolve_device
 
 Observation = Mapping[str, np.ndarray]
-"""One step: depth (H,W) metres, labels (H,W) int or None, K (3,3), T_base_camera (4,4), h (9,)."""
+"""One step: depth (H,W) metres, labels (H,W) int or None, K (3,3), T_base_camera (4,4), h (9,).
+Treated as immutable: an observation passed again (the same object, as the older step of the
+history is) reuses the cloud built for it at the previous call."""
 
 
 INFERENCE_FIELDS = ("n_action_steps", "diffusion.inference_steps")
@@ -83,6 +85,7 @@ class Policy:
         """Start of an episode: the same seed gives the same actions for the same observations."""
         self.rng = np.random.default_rng(self.seed)
         self.gen = torch.Generator().manual_seed(self.seed)
+        self._clouds: dict[int, tuple[Observation, Cloud]] = {}
 
     def clouds(self, history: Sequence[Observation]) -> list[Cloud]:
         """SGP clouds of the last n_obs observations, the oldest repeated to pad a short history."""
@@ -90,16 +93,21 @@ class Policy:
             raise PolicyInputError("act() needs at least one observation")
         hist = list(history)[-self.cfg.n_obs_steps :]
         hist = [hist[0]] * (self.cfg.n_obs_steps - len(hist)) + hist
+        # Each observation's cloud is built once, as in training (one cloud per recorded frame):
+        # the older step of the history is the object passed as the newest one at the last call.
+        built: dict[int, tuple[Observation, Cloud]] = {}
         out = []
         for obs in hist:
-            missing = [k for k in ("depth", "K", "T_base_camera", "h") if obs.get(k) is None]
-            if missing:
-                raise PolicyInputError(f"observation lacks {missing}")
-            out.append(
-                observation_cloud(
-                    obs["depth"], obs.get("labels"), obs["K"], obs["T_base_camera"], obs["h"], self.cfg.sgp, self.rng
-                )
-            )
+            hit = built.get(id(obs)) or self._clouds.get(id(obs))
+            if hit is None or hit[0] is not obs:
+                missing = [k for k in ("depth", "K", "T_base_camera", "h") if obs.get(k) is None]
+                if missing:
+                    raise PolicyInputError(f"observation lacks {missing}")
+                hit = (obs, observation_cloud(obs["depth"], obs.get("labels"), obs["K"], obs["T_base_camera"],
+                                              obs["h"], self.cfg.sgp, self.rng))
+            built[id(obs)] = hit
+            out.append(hit[1])
+        self._clouds = built  # holds the observations, so their ids stay theirs
         return out
 
     @torch.no_grad()

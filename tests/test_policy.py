@@ -308,8 +308,30 @@ def test_act_pads_a_short_history(trained):
     p = Policy.from_checkpoint(out, device="cpu")
     one = p.predict([obs(eps[0], 0)])
     p.reset()
-    two = p.predict([obs(eps[0], 0), obs(eps[0], 0)])
+    first = obs(eps[0], 0)
+    two = p.predict([first, first])
     np.testing.assert_array_equal(one, two)
+
+
+def test_each_observation_cloud_is_built_once_as_in_training(trained, monkeypatch):
+    """The older step of the history was the newest at the last call: its cloud is reused (one
+    cloud per frame, as the trainer builds them), not sampled again at every call."""
+    import sgdapp.policy.inference as inference
+
+    out, eps = trained
+    built = []
+    real = inference.observation_cloud
+    monkeypatch.setattr(inference, "observation_cloud", lambda *a: built.append(a[0]) or real(*a))
+    p = Policy.from_checkpoint(out, device="cpu")
+    o0, o1, o2 = (obs(eps[0], t) for t in range(3))
+    c01 = p.clouds([o0, o1])
+    c12 = p.clouds([o1, o2])
+    assert len(built) == 3 and c12[0] is c01[1]
+    p.clouds([o2 | {}, o2])  # an equal but new object is a new observation
+    assert len(built) == 4
+    p.reset()
+    p.clouds([o1, o2])
+    assert len(built) == 6  # a new episode builds afresh
 
 
 def test_act_rejects_bad_observations(trained):
