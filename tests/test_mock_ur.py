@@ -252,3 +252,111 @@ def test_close_pauses_the_stream_and_types_are_exact(mock: MockURController) -> 
         while len(got) < 2:
             got += parser.feed(s.recv(4096))
         assert rp.unpack_setup_reply(got[1].payload) == (0, ["VECTOR6D", "NOT_FOUND", "UINT32"])
+
+
+class _RawSession:
+    """An RTDE session driven packet by packet with our protocol code (no client library)."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+        self.parser = rp.PacketParser()
+        self.outputs: dict[int, rp.Recipe] = {}
+        self.inputs: dict[int, rp.Recipe] = {}
+        self.latest: dict[int, dict[str, object]] = {}
+        assert self.request(rp.pack_version_request()).payload == b"\x01"
+
+    def _next(self) -> rp.Packet:
+        while True:
+            for pkt in self.parser.feed(self.sock.recv(65536)):
+                if pkt.ptype == rp.DATA_PACKAGE:
+                    rid = pkt.payload[0]
+                    self.latest[rid] = self.outputs[rid].unpack(pkt.payload)
+                else:
+                    return pkt
+
+    def request(self, packet: bytes) -> rp.Packet:
+        self.sock.sendall(packet)
+        return self._next()
+
+    def setup_outputs(self, names: list[str], frequency: float = 500.0) -> tuple[int, list[str]]:
+        rid, types = rp.unpack_setup_reply(self.request(rp.pack_setup_outputs(frequency, names)).payload)
+        if rid:
+            self.outputs[rid] = rp.Recipe(rid, tuple(names), tuple(types))
+        return rid, types
+
+    def setup_inputs(self, names: list[str]) -> tuple[int, list[str]]:
+        rid, types = rp.unpack_setup_reply(self.request(rp.pack_setup_inputs(names)).payload)
+        if rid:
+            self.inputs[rid] = rp.Recipe(rid, tuple(names), tuple(types))
+        return rid, types
+
+    def start(self) -> None:
+        assert self.request(rp.pack_packet(rp.CONTROL_PACKAGE_START)).payload == b"\x01"
+
+    def send(self, rid: int, values: dict[str, object]) -> None:
+        self.sock.sendall(rp.pack_data(self.inputs[rid], values))
+
+    def fresh(self, rid: int, timeout: float = 2.0) -> dict[str, object]:
+        """The first data package of output recipe `rid` that arrives from now on."""
+        self.sock.settimeout(timeout)
+        self.latest.pop(rid, None)
+        deadline = time.monotonic() + timeout
+        while rid not in self.latest:
+            assert time.monotonic() < deadline, f"no data for recipe {rid}"
+            for pkt in self.parser.feed(self.sock.recv(65536)):
+                if pkt.ptype == rp.DATA_PACKAGE:
+                    r = pkt.payload[0]
+                    self.latest[r] = self.outputs[r].unpack(pkt.payload)
+        return self.latest[rid]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# e-Series 5.x fields the mock lacked before issue 16 (with their official types).
+LATER_OUTPUTS = {
+    "joint_position_deviation_ratio": "DOUBLE", "tcp_offset": "VECTOR6D",
+    "actual_configurable_digital_input_bits": "UINT64", "actual_configurable_digital_output_bits": "UINT64",
+    "encoder0_raw": "INT32", "encoder1_raw": "INT32", "collision_detection_ratio": "DOUBLE",
+    "time_scale_source": "INT32", "actual_TCP_acceleration": "VECTOR6D", "target_TCP_acceleration": "VECTOR6D",
+    "target_execution_time": "DOUBLE", "actual_robot_energy_consumed": "DOUBLE",
+    "actual_robot_braking_energy_dissipated": "DOUBLE", "wrench_calc_from_currents": "VECTOR6D",
+    "target_gravity": "VECTOR3D", "target_base_acceleration": "VECTOR6D", "target_base_wrench": "VECTOR6D",
+    "control_step": "UINT64",
+}
+LATER_INPUTS = {
+    "standard_analog_output_mask": "UINT8", "standard_analog_output_type": "UINT8",
+    "standard_analog_output_0": "DOUBLE", "standard_analog_output_1": "DOUBLE",
+    "external_force_torque": "VECTOR6D",
+}
+
+
+def test_every_published_field_is_accepted(mock: MockURController) -> None:
+    s = _RawSession(mock.ports.rtde)
+    try:
+        names = list(LATER_OUTPUTS)
+        rid, types = s.setup_outputs(names)
+        assert rid == 1 and types == list(LATER_OUTPUTS.values())
+        in_rid, in_types = s.setup_inputs(list(LATER_INPUTS))
+        assert in_rid == 1 and in_types == list(LATER_INPUTS.values())
+        s.start()
+        s.send(in_rid, {"standard_analog_output_mask": 0, "standard_analog_output_type": 0,
+                        "standard_analog_output_0": 0.0, "standard_analog_output_1": 0.0,
+                        "external_force_torque": (1.0, 2.0, 3.0, 0.0, 0.0, 0.0)})
+        first = s.fresh(rid)
+        later = s.fresh(rid)
+        assert later["target_gravity"] == (0.0, 0.0, -9.82)
+        assert later["tcp_offset"] == (0.0,) * 6  # the TCP at the flange, as the kinematic arm has it
+        assert 0.0 <= later["joint_position_deviation_ratio"] <= 1.0  # type: ignore[operator]
+        assert later["control_step"] > first["control_step"]  # type: ignore[operator]
+        # Every other field too, in recipes within the controller's 2048-byte limit on names.
+        chunk: list[str] = []
+        for name in sorted(rp.OUTPUT_TYPES):
+            if len(",".join([*chunk, name])) > 2048:
+                rid, types = s.setup_outputs(chunk, frequency=10.0)
+                assert rid and rp.NOT_FOUND not in types
+                chunk = []
+            chunk.append(name)
+        assert s.setup_outputs(chunk, frequency=10.0)[0]
+    finally:
+        s.close()

@@ -149,8 +149,7 @@ class MockURController:
         self.program_name = "<unnamed>"
         self.loaded_urp: str | None = None
         self.scripts: list[str] = []
-        self._inputs: dict[str, object] = {name: (0.0 if t == "DOUBLE" else 0)
-                                           for name, t in rp.INPUT_TYPES.items()}
+        self._inputs: dict[str, object] = {name: _default(t) for name, t in rp.INPUT_TYPES.items()}
         self._outputs_regs: dict[str, object] = {}
         self._input_queue: collections.deque[tuple[float, str, object]] = collections.deque()
         self._held_inputs: dict[str, int] = {}
@@ -386,6 +385,7 @@ class MockURController:
             "actual_robot_voltage": 48.0 if powered else 0.0,
             "actual_joint_voltage": (48.0 if powered else 0.0,) * 6,
             "actual_execution_time": 0.2, "payload": 1.0, "tool_mode": 0,
+            "control_step": self._tick + self._lost_cycles,
         }
         # Layers instead of one merged dict: a cycle only builds what changes.
         self._snapshot = collections.ChainMap(dynamic, dict(self._outputs_regs), dict(self._inputs),
@@ -561,7 +561,12 @@ def _default(t: str) -> object:
     return {"DOUBLE": 0.0, "BOOL": False}.get(t, 0)
 
 
-_DEFAULT_OUTPUTS: dict[str, object] = {name: _default(t) for name, t in rp.OUTPUT_TYPES.items()}
+_DEFAULT_OUTPUTS: dict[str, object] = {
+    **{name: _default(t) for name, t in rp.OUTPUT_TYPES.items()},
+    # Fields whose zero would be implausible on a controller at rest.
+    "target_gravity": (0.0, 0.0, -9.82),  # m/s^2 in the base frame, base mounted upright
+    "target_execution_time": 0.2,
+}
 
 
 def _lower_register(name: str) -> bool:

@@ -105,6 +105,17 @@ OUTPUT_TYPES: dict[str, str] = {
     "script_control_line": "UINT32", "tool_output_mode": "UINT8",
     "tool_digital_output0_mode": "UINT8", "tool_digital_output1_mode": "UINT8",
     "actual_current_as_torque": "VECTOR6D",
+    # Later additions to the published e-Series list (5.x releases up to 5.2x).
+    "tcp_offset": "VECTOR6D", "actual_TCP_acceleration": "VECTOR6D",
+    "target_TCP_acceleration": "VECTOR6D", "target_execution_time": "DOUBLE",
+    "actual_configurable_digital_input_bits": "UINT64",
+    "actual_configurable_digital_output_bits": "UINT64",
+    "actual_robot_energy_consumed": "DOUBLE", "actual_robot_braking_energy_dissipated": "DOUBLE",
+    "encoder0_raw": "INT32", "encoder1_raw": "INT32",
+    "joint_position_deviation_ratio": "DOUBLE", "collision_detection_ratio": "DOUBLE",
+    "wrench_calc_from_currents": "VECTOR6D", "time_scale_source": "INT32",
+    "target_gravity": "VECTOR3D", "target_base_acceleration": "VECTOR6D",
+    "target_base_wrench": "VECTOR6D", "control_step": "UINT64",
     **_register_types(),
 }
 
@@ -114,6 +125,9 @@ INPUT_TYPES: dict[str, str] = {
     "standard_digital_output_mask": "UINT8", "standard_digital_output": "UINT8",
     "configurable_digital_output_mask": "UINT8", "configurable_digital_output": "UINT8",
     "tool_digital_output_mask": "UINT8", "tool_digital_output": "UINT8",
+    "standard_analog_output_mask": "UINT8", "standard_analog_output_type": "UINT8",
+    "standard_analog_output_0": "DOUBLE", "standard_analog_output_1": "DOUBLE",
+    "external_force_torque": "VECTOR6D",
     "input_bit_registers0_to_31": "UINT32", "input_bit_registers32_to_63": "UINT32",
     **{f"input_int_register_{i}": "INT32" for i in range(48)},
     **{f"input_double_register_{i}": "DOUBLE" for i in range(48)},
