@@ -360,3 +360,84 @@ def test_every_published_field_is_accepted(mock: MockURController) -> None:
         assert s.setup_outputs(chunk, frequency=10.0)[0]
     finally:
         s.close()
+
+
+def test_inputs_drive_the_outputs_under_their_masks(mock: MockURController) -> None:
+    s = _RawSession(mock.ports.rtde)
+    try:
+        out, _ = s.setup_outputs(["actual_digital_output_bits", "actual_configurable_digital_output_bits",
+                                  "standard_analog_output0", "standard_analog_output1", "analog_io_types"])
+        dig, _ = s.setup_inputs(["standard_digital_output_mask", "standard_digital_output",
+                                 "configurable_digital_output_mask", "configurable_digital_output",
+                                 "tool_digital_output_mask", "tool_digital_output"])
+        ana, _ = s.setup_inputs(list(LATER_INPUTS)[:4])
+        s.start()
+        s.send(dig, {"standard_digital_output_mask": 0b0110, "standard_digital_output": 0b1111,
+                     "configurable_digital_output_mask": 0b1, "configurable_digital_output": 0b1,
+                     "tool_digital_output_mask": 0b10, "tool_digital_output": 0b10})
+        # output 0 in the voltage domain at half scale, output 1 in the current domain at a quarter
+        s.send(ana, {"standard_analog_output_mask": 0b11, "standard_analog_output_type": 0b01,
+                     "standard_analog_output_0": 0.5, "standard_analog_output_1": 0.25})
+        time.sleep(0.05)
+        got = s.fresh(out)
+        assert got["actual_digital_output_bits"] == 0b0110 | (0b1 << 8) | (0b10 << 16)
+        assert got["actual_configurable_digital_output_bits"] == 0b1
+        assert got["standard_analog_output0"] == pytest.approx(5.0)  # volts
+        assert got["standard_analog_output1"] == pytest.approx(0.008)  # amperes, 4-20 mA
+        assert got["analog_io_types"] & 0b1100 == 0b0100
+        # Pins outside the mask keep their state: clear pin 1 only.
+        s.send(dig, {"standard_digital_output_mask": 0b0010, "standard_digital_output": 0,
+                     "configurable_digital_output_mask": 0, "configurable_digital_output": 0xFF,
+                     "tool_digital_output_mask": 0, "tool_digital_output": 0})
+        s.send(ana, {"standard_analog_output_mask": 0b10, "standard_analog_output_type": 0b11,
+                     "standard_analog_output_0": 0.0, "standard_analog_output_1": 1.0})
+        time.sleep(0.05)
+        got = s.fresh(out)
+        assert got["actual_digital_output_bits"] == 0b0100 | (0b1 << 8) | (0b10 << 16)
+        assert got["standard_analog_output0"] == pytest.approx(5.0)  # not in the mask: unchanged
+        assert got["standard_analog_output1"] == pytest.approx(10.0)  # now voltage, full scale
+    finally:
+        s.close()
+
+
+UR_RTDE_IO_CLIENT = r"""
+import json, time, rtde_io, rtde_receive
+io = rtde_io.RTDEIOInterface("127.0.0.1")
+r = rtde_receive.RTDEReceiveInterface("127.0.0.1")
+ok = [io.setStandardDigitalOut(1, True), io.setConfigurableDigitalOut(2, True), io.setToolDigitalOut(0, True),
+      io.setAnalogOutputVoltage(0, 0.5), io.setAnalogOutputCurrent(1, 0.25)]
+time.sleep(0.3)
+out = {"ok": ok, "bits": r.getActualDigitalOutputBits(), "a0": r.getStandardAnalogOutput0(),
+       "a1": r.getStandardAnalogOutput1()}
+io.setStandardDigitalOut(1, False)
+time.sleep(0.3)
+out["bits_after"] = r.getActualDigitalOutputBits()
+io.disconnect()
+r.disconnect()
+print(json.dumps(out))
+"""
+
+
+def test_ur_rtde_io_interface_sets_outputs_on_our_mock() -> None:
+    pytest.importorskip("rtde_io")
+    if not _port_free(30004):
+        pytest.skip("port 30004 is busy; ur-rtde's interfaces cannot use another port")
+    m = MockURController(KinematicArm(), MockConfig(ports=MockPorts(30004, 0, 0, 0, 0, 0), powered=True))
+    try:
+        m.start()
+    except OSError as exc:
+        pytest.skip(f"port 30004 taken meanwhile: {exc}")
+    try:
+        # Before issue 16 the analog recipe came back NOT_FOUND, ur-rtde's recipe ids lost step
+        # with the mock's, and the client aborted (SIGABRT) on the dropped connection.
+        proc = subprocess.run([sys.executable, "-c", UR_RTDE_IO_CLIENT],
+                              capture_output=True, text=True, timeout=40)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert out["ok"] == [True] * 5
+        assert out["bits"] == (1 << 1) | (1 << (8 + 2)) | (1 << 16)
+        assert out["bits_after"] == (1 << (8 + 2)) | (1 << 16)
+        assert out["a0"] == pytest.approx(5.0)
+        assert out["a1"] == pytest.approx(0.008)
+    finally:
+        m.close()

@@ -32,6 +32,7 @@ from sgdapp.drivers.mock_ur.dashboard import (
     dashboard_reply,
 )
 from sgdapp.drivers.mock_ur.gripper import GripperEmulator
+from sgdapp.drivers.mock_ur.io_state import OutputIO
 from sgdapp.drivers.mock_ur.net import TcpServer
 from sgdapp.drivers.mock_ur.program import ProgramEmulator
 from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
@@ -151,7 +152,10 @@ class MockURController:
         self.scripts: list[str] = []
         self._inputs: dict[str, object] = {name: _default(t) for name, t in rp.INPUT_TYPES.items()}
         self._outputs_regs: dict[str, object] = {}
-        self._input_queue: collections.deque[tuple[float, str, object]] = collections.deque()
+        self.io = OutputIO()
+        self._io_fields = self.io.fields()
+        # Whole input packages, applied in order once due (masks act per package).
+        self._input_queue: collections.deque[tuple[float, dict[str, object]]] = collections.deque()
         self._held_inputs: dict[str, int] = {}
         self._rtde_conns: dict[int, _RTDEConnection] = {}
         self._next_conn = 1
@@ -330,9 +334,14 @@ class MockURController:
 
     def _apply_inputs(self, now: float) -> None:
         q = self._input_queue
+        changed = False
         while q and q[0][0] <= now - self.faults.latency:
-            _, name, value = q.popleft()
-            self._inputs[name] = value
+            _, package = q.popleft()
+            self._inputs.update(package)
+            self.io.apply(package, self._inputs)
+            changed = True
+        if changed:
+            self._io_fields = self.io.fields()
 
     def _advance_modes(self, now: float) -> None:
         if self._pending_mode is not None and now >= self._pending_mode[0]:
@@ -388,8 +397,8 @@ class MockURController:
             "control_step": self._tick + self._lost_cycles,
         }
         # Layers instead of one merged dict: a cycle only builds what changes.
-        self._snapshot = collections.ChainMap(dynamic, dict(self._outputs_regs), dict(self._inputs),
-                                              _DEFAULT_OUTPUTS)
+        self._snapshot = collections.ChainMap(dynamic, self._io_fields, dict(self._outputs_regs),
+                                              dict(self._inputs), _DEFAULT_OUTPUTS)
 
     # -- programs ------------------------------------------------------------------------------
 
@@ -520,12 +529,10 @@ class MockURController:
             if not pkt.payload or pkt.payload[0] not in conn.inputs:
                 raise rp.RTDEProtocolError("data package for an unknown input recipe")
             values = conn.inputs[pkt.payload[0]].unpack(pkt.payload)
-            now = time.monotonic()
+            # The controller keeps the last finite value of a register written with a NaN or inf.
+            package = {name: value for name, value in values.items() if _finite(value)}
             with self._lock:
-                for name, value in values.items():
-                    if isinstance(value, float) and not math.isfinite(value):
-                        continue  # the controller keeps the last finite register value
-                    self._input_queue.append((now, name, value))
+                self._input_queue.append((time.monotonic(), package))
         elif t == rp.TEXT_MESSAGE:
             rp.unpack_text_message(pkt.payload)
         else:
@@ -567,6 +574,14 @@ _DEFAULT_OUTPUTS: dict[str, object] = {
     "target_gravity": (0.0, 0.0, -9.82),  # m/s^2 in the base frame, base mounted upright
     "target_execution_time": 0.2,
 }
+
+
+def _finite(value: object) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, tuple):
+        return all(_finite(v) for v in value)
+    return True
 
 
 def _lower_register(name: str) -> bool:
