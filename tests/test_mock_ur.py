@@ -400,6 +400,30 @@ def test_inputs_drive_the_outputs_under_their_masks(mock: MockURController) -> N
         s.close()
 
 
+def test_the_256th_recipe_is_refused_and_other_clients_keep_their_stream(mock: MockURController) -> None:
+    greedy = _RawSession(mock.ports.rtde)
+    other = _RawSession(mock.ports.rtde)  # connected after: streamed to after the greedy one each cycle
+    try:
+        assert greedy.setup_outputs(["timestamp"])[0] == 1
+        for i in range(2, 256):  # ids are one byte, 0 means refused: 255 fit
+            assert greedy.setup_outputs(["timestamp"], frequency=1.0)[0] == i
+        rid, types = greedy.setup_outputs(["actual_q", "timestamp"])
+        assert rid == 0 and types == ["VECTOR6D", "DOUBLE"]  # refused, as a controller does
+        assert greedy.setup_inputs(["input_int_register_40"])[0] == 1
+        greedy.start()
+        o = other.setup_outputs(["timestamp"])[0]
+        other.start()
+        t0 = other.fresh(o)["timestamp"]
+        time.sleep(0.1)
+        assert other.fresh(o)["timestamp"] > t0  # type: ignore[operator]
+        assert greedy.fresh(1)["timestamp"] > t0  # type: ignore[operator]
+        conn = mock._rtde_conns[min(mock._rtde_conns)]
+        assert len(conn.outputs) == 255 and max(conn.outputs) == 255
+    finally:
+        greedy.close()
+        other.close()
+
+
 UR_RTDE_IO_CLIENT = r"""
 import json, time, rtde_io, rtde_receive
 io = rtde_io.RTDEIOInterface("127.0.0.1")

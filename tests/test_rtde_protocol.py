@@ -31,6 +31,16 @@ def test_recipe_round_trip_all_types() -> None:
     assert recipe.unpack(pkt.payload) == values
 
 
+def test_recipe_ids_fit_one_byte() -> None:
+    """A 256th id used to be masked to 0 (the "refused" answer) and then fail every pack."""
+    rp.Recipe(rp.MAX_RECIPE_ID, ("t",), ("DOUBLE",))
+    for bad in (256, -1):
+        with pytest.raises(rp.RTDEProtocolError, match="one byte"):
+            rp.Recipe(bad, ("t",), ("DOUBLE",))
+        with pytest.raises(rp.RTDEProtocolError, match="one byte"):
+            rp.pack_setup_reply(rp.CONTROL_PACKAGE_SETUP_OUTPUTS, bad, ["DOUBLE"])
+
+
 def test_parser_reassembles_split_packets() -> None:
     data = rp.pack_text_message("hello", "src", rp.LEVEL_WARNING) + rp.pack_version_request()
     parser = rp.PacketParser()

@@ -323,14 +323,18 @@ class MockURController:
         if self.faults.stalled:
             return
         for conn in conns:
-            if not conn.started:
-                continue
+            if conn.started:
+                self._stream_to(conn, snapshot)
+
+    def _stream_to(self, conn: _RTDEConnection, snapshot: collections.abc.Mapping[str, object]) -> None:
+        """One client's due packages; a failure stops that client only, never the others."""
+        try:
             for recipe, every in list(conn.outputs.values()):
                 if self._tick % every == 0:
-                    try:
-                        conn.stream(rp.pack_data(recipe, snapshot))
-                    except rp.RTDEProtocolError:
-                        log.exception("cannot pack output recipe")
+                    conn.stream(rp.pack_data(recipe, snapshot))
+        except Exception:
+            log.exception("mock RTDE: cannot stream to connection %d; stopping its stream", conn.id)
+            conn.started = False
 
     def _apply_inputs(self, now: float) -> None:
         q = self._input_queue
@@ -493,7 +497,7 @@ class MockURController:
             max_f = self.frequency
             ok = names and rp.NOT_FOUND not in types and 0 < freq <= max_f
             rid = 0
-            if ok:
+            if ok and _recipe_slot_left(conn.outputs, conn.id, "output"):
                 rid = len(conn.outputs) + 1
                 every = max(1, round(max_f / freq))
                 conn.outputs[rid] = (rp.Recipe(rid, tuple(names), tuple(types)), every)
@@ -512,7 +516,7 @@ class MockURController:
                     types.append(typ)
                 ok = names and all(x not in (rp.NOT_FOUND, rp.IN_USE) for x in types)
                 rid = 0
-                if ok:
+                if ok and _recipe_slot_left(conn.inputs, conn.id, "input"):
                     rid = len(conn.inputs) + 1
                     conn.inputs[rid] = rp.Recipe(rid, tuple(names), tuple(types))
                     for n in names:
@@ -582,6 +586,15 @@ def _finite(value: object) -> bool:
     if isinstance(value, tuple):
         return all(_finite(v) for v in value)
     return True
+
+
+def _recipe_slot_left(recipes: collections.abc.Sized, conn_id: int, kind: str) -> bool:
+    """Ids are one byte and 0 means refused: the 256th recipe is answered 0 and not kept."""
+    if len(recipes) < rp.MAX_RECIPE_ID:
+        return True
+    log.warning("mock RTDE: connection %d asked for a %s recipe beyond %d; refused",
+                conn_id, kind, rp.MAX_RECIPE_ID)
+    return False
 
 
 def _lower_register(name: str) -> bool:

@@ -56,6 +56,8 @@ TYPE_FORMATS: dict[str, str] = {
 }
 VECTOR_LENGTHS = {"VECTOR3D": 3, "VECTOR6D": 6, "VECTOR6INT32": 6, "VECTOR6UINT32": 6}
 NOT_FOUND = "NOT_FOUND"
+# Recipe ids are one byte and 0 means "refused", so a connection has at most 255 of each kind.
+MAX_RECIPE_ID = 255
 IN_USE = "IN_USE"
 
 
@@ -264,7 +266,14 @@ def pack_setup_inputs(names: Sequence[str]) -> bytes:
 
 
 def pack_setup_reply(ptype: int, recipe_id: int, types: Sequence[str]) -> bytes:
-    return pack_packet(ptype, bytes([recipe_id & 0xFF]) + ",".join(types).encode("ascii"))
+    _check_recipe_id(recipe_id)
+    return pack_packet(ptype, bytes([recipe_id]) + ",".join(types).encode("ascii"))
+
+
+def _check_recipe_id(recipe_id: int) -> None:
+    """Ids travel as one byte; masking a larger one would alias another recipe (or 0, "refused")."""
+    if not 0 <= recipe_id <= MAX_RECIPE_ID:
+        raise RTDEProtocolError(f"recipe id {recipe_id} does not fit in one byte")
 
 
 def unpack_setup_reply(payload: bytes) -> tuple[int, list[str]]:
@@ -284,6 +293,7 @@ class Recipe:
     types: tuple[str, ...]
 
     def __post_init__(self) -> None:
+        _check_recipe_id(self.recipe_id)
         if len(self.names) != len(self.types):
             raise RTDEProtocolError("recipe has different numbers of names and types")
         for t in self.types:
