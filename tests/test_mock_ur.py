@@ -465,3 +465,25 @@ def test_ur_rtde_io_interface_sets_outputs_on_our_mock() -> None:
         assert out["a1"] == pytest.approx(0.008)
     finally:
         m.close()
+
+
+UR_RTDE_DASHBOARD_CLIENT = r"""
+import json, sys, dashboard_client
+d = dashboard_client.DashboardClient("127.0.0.1", int(sys.argv[1]))
+d.connect()
+out = {"saved_none": d.isProgramSaved()}
+d.loadURP("pick.urp")
+out["saved"] = d.isProgramSaved()
+d.disconnect()
+print(json.dumps(out))
+"""
+
+
+def test_ur_rtde_dashboard_reads_is_program_saved(mock: MockURController) -> None:
+    pytest.importorskip("dashboard_client")
+    proc = subprocess.run([sys.executable, "-c", UR_RTDE_DASHBOARD_CLIENT, str(mock.ports.dashboard)],
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out == {"saved_none": False, "saved": True}  # before: False after loading ("true ...")
+    assert mock.dashboard_reply("isProgramSaved") == "True pick.urp"

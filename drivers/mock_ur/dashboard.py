@@ -95,5 +95,14 @@ def dashboard_reply(c: MockURController, cmd: str) -> str:
     if lower.startswith("setuserrole "):
         return "Setting user role: " + cmd[12:].strip()
     if lower == "isprogramsaved":
-        return f"true {c.loaded_urp or '<unnamed>'}"
+        return program_saved_reply(c.loaded_urp)
     return f"could not understand: '{cmd}'"
+
+
+def program_saved_reply(loaded: str | None) -> str:
+    """`isProgramSaved`: capitalised, because ur_rtde's DashboardClient (1.6) looks for "True".
+
+    A program loaded from a file is saved; with none loaded the controller holds an unsaved
+    `<unnamed>` one.
+    """
+    return f"True {loaded}" if loaded else "False <unnamed>"
