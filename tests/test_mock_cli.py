@@ -14,6 +14,7 @@ import pytest
 from sgdapp.app.cli import main
 from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox
+from sgdapp.drivers.ur5e import rtde_protocol as rp
 from sgdapp.drivers.ur5e.robot import UR5eConfig, UR5eRobot
 from sgdapp.drivers.ur5e.urscript import ProgramConfig
 
@@ -57,6 +58,52 @@ def test_cli_mock_serves_our_driver() -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+def test_cli_mock_on_ipv6_loopback() -> None:
+    """`--host ::1` serves on IPv6 (before: an IPv4 socket was asked to bind ::1 and failed)."""
+    off = _free_offset()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "sgdapp.app.cli", "mock-ur", "--backend", "kinematic",
+                             "--host", "::1", "--port-offset", str(off), "--seconds", "15"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        if not _ipv6_loopback():  # then one clear line and a non-zero exit
+            assert proc.wait(timeout=30) != 0
+            err = proc.stderr.read().strip().splitlines()
+            assert len(err) == 1 and "IPv6 is not supported" in err[0], err
+            return
+        line = proc.stdout.readline()
+        assert f"RTDE {30004 + off}" in line, proc.stderr.read() if proc.poll() is not None else line
+        with socket.create_connection(("::1", 30004 + off), timeout=5) as s:
+            s.sendall(rp.pack_version_request())
+            (pkt,) = rp.PacketParser().feed(s.recv(16))
+            assert pkt.payload == b"\x01"
+        with socket.create_connection(("::1", 29999 + off), timeout=5) as s:
+            assert s.recv(100).startswith(b"Connected: Universal Robots Dashboard Server")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_ipv6_missing_is_said_in_one_line() -> None:
+    """Where the OS has no IPv6, the bind fails with a reason that is not a port clash."""
+    import errno
+
+    from sgdapp.app.commands.mock_ur import _bind_error
+
+    msg = _bind_error("::1", 0, OSError(errno.EADDRNOTAVAIL, "Cannot assign requested address"))
+    assert "IPv6 is not supported" in msg and "\n" not in msg
+    assert "try --port-offset" in _bind_error("::1", 0, OSError(errno.EADDRINUSE, "Address in use"))
 
 
 def test_cli_errors(capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,6 +7,7 @@ driver (ours, or a third-party client) can be run end to end without an arm.
 from __future__ import annotations
 
 import argparse
+import errno
 import ipaddress
 import sys
 import time
@@ -46,6 +47,14 @@ def _backend(args: argparse.Namespace):
     return env.robot, env.kinematics.ik
 
 
+def _bind_error(host: str, offset: int, exc: OSError) -> str:
+    """One line saying why the ports could not be bound; IPv6 missing is not a port clash."""
+    v6 = isinstance(ipaddress.ip_address(host), ipaddress.IPv6Address)
+    if v6 and exc.errno in (errno.EAFNOSUPPORT, errno.EADDRNOTAVAIL, errno.EPROTONOSUPPORT):
+        return f"cannot bind {host}: IPv6 is not supported on this machine ({exc.strerror}); use --host 127.0.0.1"
+    return f"cannot bind the mock's ports on {host} (offset {offset}): {exc}; try --port-offset"
+
+
 def cmd_mock_ur(args: argparse.Namespace) -> int:
     from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 
@@ -67,8 +76,7 @@ def cmd_mock_ur(args: argparse.Namespace) -> int:
     try:
         mock.start()
     except OSError as exc:
-        raise CliError(f"cannot bind the mock's ports on {args.host} (offset {args.port_offset}): {exc}; "
-                       "try --port-offset") from exc
+        raise CliError(_bind_error(args.host, args.port_offset, exc)) from exc
     p = mock.ports
     print(f"mock UR controller on {args.host}: RTDE {p.rtde}, dashboard {p.dashboard}, "
           f"script {p.primary}/{p.secondary}/{p.realtime}, gripper {p.gripper} "

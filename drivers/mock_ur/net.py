@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import logging
 import socket
 import threading
@@ -11,6 +12,14 @@ from collections.abc import Callable
 log = logging.getLogger(__name__)
 
 Handler = Callable[[socket.socket], None]
+
+
+def address_family(host: str) -> socket.AddressFamily:
+    """AF_INET6 for an IPv6 literal (`::1`), else AF_INET: an IPv4 socket cannot bind `::1`."""
+    try:
+        return socket.AF_INET6 if isinstance(ipaddress.ip_address(host), ipaddress.IPv6Address) else socket.AF_INET
+    except ValueError:
+        return socket.AF_INET  # a host name: bind resolves it as IPv4, as before
 
 
 class TcpServer:
@@ -33,7 +42,7 @@ class TcpServer:
         return self._listener.getsockname()[1]
 
     def start(self) -> None:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock = socket.socket(address_family(self.host), socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind((self.host, self._requested_port))
