@@ -2,9 +2,10 @@
 
 Behind the sockets a backend arm (anything implementing `drivers.interfaces.Robot`: the MuJoCo
 stand-in in the app, `KinematicArm` in protocol tests) is stepped at 500 Hz. RTDE streams its
-state with the official field types, the control program our driver uploads is recognised and
-its register semantics emulated (watchdog included), the dashboard and gripper answer with the
-replies real clients compare byte for byte, and robot/safety modes move as a controller's do.
+state with the official field types, the control program our driver uploads (and ur_rtde's, see
+`ur_rtde_control`) is recognised and its register semantics emulated (watchdog included), the
+dashboard and gripper answer with the replies real clients compare byte for byte, and
+robot/safety modes move as a controller's do.
 Faults (protective stop, dropped connections, a stalled stream, added latency, a controller
 that never starts the program) can be injected for tests.
 """
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from sgdapp.drivers.interfaces import Robot, RobotError, RobotState
+from sgdapp.drivers.mock_ur import ur_rtde_control
 from sgdapp.drivers.mock_ur.dashboard import (
     IDLE,
     POWER_OFF,
@@ -35,6 +37,7 @@ from sgdapp.drivers.mock_ur.gripper import GripperEmulator
 from sgdapp.drivers.mock_ur.io_state import OutputIO
 from sgdapp.drivers.mock_ur.net import TcpServer
 from sgdapp.drivers.mock_ur.program import ProgramEmulator
+from sgdapp.drivers.mock_ur.ur_rtde_control import UrRtdeControl
 from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
 from sgdapp.drivers.ur5e import dh as ur5e_dh
 from sgdapp.drivers.ur5e import rtde_protocol as rp
@@ -147,6 +150,7 @@ class MockURController:
         self._pending_mode: tuple[float, int] | None = None
         self._protective_since = 0.0
         self.program: ProgramEmulator | None = None
+        self.ur_rtde: UrRtdeControl | None = None  # ur_rtde's control script, when that runs
         self.program_name = "<unnamed>"
         self.loaded_urp: str | None = None
         self.scripts: list[str] = []
@@ -156,6 +160,7 @@ class MockURController:
         self._io_fields = self.io.fields()
         # Whole input packages, applied in order once due (masks act per package).
         self._input_queue: collections.deque[tuple[float, dict[str, object]]] = collections.deque()
+        self._input_written: dict[str, float] = {}  # when each input was last written (watchdogs)
         self._held_inputs: dict[str, int] = {}
         self._rtde_conns: dict[int, _RTDEConnection] = {}
         self._next_conn = 1
@@ -232,18 +237,22 @@ class MockURController:
         with self._lock:
             self.safety_mode = SAFETY_PROTECTIVE_STOP
             self._protective_since = time.monotonic()
-            if self.program is not None:
-                self.program.protective_stop(self.config.protective_decel)
+            self._brake_programs(self.config.protective_decel)
             self._stop_program("protective stop")
 
     def trigger_emergency_stop(self) -> None:
         """The e-stop button: brake hard, stop the program, the gripper answers `?`."""
         with self._lock:
             self.safety_mode = SAFETY_ROBOT_EMERGENCY_STOP
-            if self.program is not None:
-                self.program.protective_stop(self.config.protective_decel)
+            self._brake_programs(self.config.protective_decel)
             self._stop_program("emergency stop")
             self.gripper.estopped = True
+
+    def _brake_programs(self, decel: float) -> None:
+        if self.program is not None:
+            self.program.protective_stop(decel)
+        if self.ur_rtde is not None:
+            self.ur_rtde.protective_stop(decel)
 
     def release_emergency_stop(self) -> None:
         """Button released; as on a real arm the brakes stay on until power on + brake release."""
@@ -265,7 +274,7 @@ class MockURController:
 
     @property
     def program_running(self) -> bool:
-        return self.program is not None and self._program_playing
+        return (self.program is not None or self.ur_rtde is not None) and self._program_playing
 
     _program_playing = False
 
@@ -342,6 +351,7 @@ class MockURController:
         while q and q[0][0] <= now - self.faults.latency:
             _, package = q.popleft()
             self._inputs.update(package)
+            self._input_written.update(dict.fromkeys(package, now))
             self.io.apply(package, self._inputs)
             changed = True
         if changed:
@@ -357,6 +367,8 @@ class MockURController:
         prog = self.program
         if self.robot_mode != RUNNING:
             return self._q_cmd  # brakes hold
+        if self.ur_rtde is not None:
+            return self._ur_rtde_command(self.ur_rtde, now)
         if prog is None:
             return self._q_cmd
         regs = prog.config.registers
@@ -369,6 +381,17 @@ class MockURController:
         self._outputs_regs[f"output_int_register_{regs.state}"] = int(prog.state)
         self._outputs_regs[f"output_int_register_{regs.echo}"] = int(prog.echo)
         return cmd.q
+
+    def _ur_rtde_command(self, script: UrRtdeControl, now: float) -> np.ndarray:
+        """A cycle of ur_rtde's control script; it ends the program itself (stopScript, watchdog)."""
+        if not self._program_playing:
+            script.stop("program stopped")
+        written = self._input_written.get(script.command_field, script.started_at)
+        q = script.step(self._inputs, now, written, self._state.tcp)
+        self._outputs_regs.update(script.outputs)
+        if script.finished:
+            self._stop_program(script.why)
+        return q
 
     def _update_snapshot(self) -> None:
         st = self._state
@@ -422,16 +445,32 @@ class MockURController:
             if self.robot_mode != RUNNING or self.safety_mode != SAFETY_NORMAL:
                 log.warning("mock: cannot start program, robot not running or not safe")
                 return
+            if self.ur_rtde is not None:
+                self.ur_rtde.stop("replaced by another program")
+            offset = ur_rtde_control.recognise(text)
+            if offset is not None:
+                self._start_ur_rtde(offset)
+                return
             cfg = urscript.parse(text)
             if cfg is None:
                 # A foreign program replaces ours; we do not emulate it, so it "ends" at once.
                 self._stop_program("replaced by a foreign program")
                 return
             cfg = replace(cfg)
+            self.ur_rtde = None
             self.program = ProgramEmulator(cfg, self._q_cmd)
             self.program_name = urscript.PROGRAM_NAME
             self._outputs_regs[f"output_int_register_{cfg.registers.state}"] = int(self.program.state)
             self._program_playing = True
+
+    def _start_ur_rtde(self, offset: int) -> None:
+        """ur_rtde's control script replaces whatever ran; the caller holds the lock."""
+        self.program = None
+        self.ur_rtde = UrRtdeControl(offset, self._q_cmd, self._ik, self.period, time.monotonic())
+        self.program_name = ur_rtde_control.PROGRAM_NAME
+        self._outputs_regs.update(self.ur_rtde.outputs)
+        self._program_playing = True
+        log.info("mock: ur_rtde's control script started (registers from %d)", offset)
 
     def _stop_program(self, why: str) -> None:
         if self._program_playing:
