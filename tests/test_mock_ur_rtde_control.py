@@ -16,7 +16,7 @@ from sgdapp.drivers.ur5e import dh as ur5e_dh
 
 pytestmark = pytest.mark.timeout(120)
 
-# ur_rtde's fixed ports: RTDE, dashboard and the three script ports.
+# ur_rtde dials RTDE 30004, the dashboard 29999 and the real-time port 30003 for its script.
 UR_PORTS = MockPorts(30004, 29999, 30001, 30002, 30003, 0)
 
 UR_RTDE_CONTROL_CLIENT = r"""
