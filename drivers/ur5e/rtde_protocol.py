@@ -56,6 +56,8 @@ TYPE_FORMATS: dict[str, str] = {
 }
 VECTOR_LENGTHS = {"VECTOR3D": 3, "VECTOR6D": 6, "VECTOR6INT32": 6, "VECTOR6UINT32": 6}
 NOT_FOUND = "NOT_FOUND"
+# Recipe ids are one byte and 0 means "refused", so a connection has at most 255 of each kind.
+MAX_RECIPE_ID = 255
 IN_USE = "IN_USE"
 
 
@@ -105,6 +107,17 @@ OUTPUT_TYPES: dict[str, str] = {
     "script_control_line": "UINT32", "tool_output_mode": "UINT8",
     "tool_digital_output0_mode": "UINT8", "tool_digital_output1_mode": "UINT8",
     "actual_current_as_torque": "VECTOR6D",
+    # Later additions to the published e-Series list (5.x releases up to 5.2x).
+    "tcp_offset": "VECTOR6D", "actual_TCP_acceleration": "VECTOR6D",
+    "target_TCP_acceleration": "VECTOR6D", "target_execution_time": "DOUBLE",
+    "actual_configurable_digital_input_bits": "UINT64",
+    "actual_configurable_digital_output_bits": "UINT64",
+    "actual_robot_energy_consumed": "DOUBLE", "actual_robot_braking_energy_dissipated": "DOUBLE",
+    "encoder0_raw": "INT32", "encoder1_raw": "INT32",
+    "joint_position_deviation_ratio": "DOUBLE", "collision_detection_ratio": "DOUBLE",
+    "wrench_calc_from_currents": "VECTOR6D", "time_scale_source": "INT32",
+    "target_gravity": "VECTOR3D", "target_base_acceleration": "VECTOR6D",
+    "target_base_wrench": "VECTOR6D", "control_step": "UINT64",
     **_register_types(),
 }
 
@@ -114,6 +127,9 @@ INPUT_TYPES: dict[str, str] = {
     "standard_digital_output_mask": "UINT8", "standard_digital_output": "UINT8",
     "configurable_digital_output_mask": "UINT8", "configurable_digital_output": "UINT8",
     "tool_digital_output_mask": "UINT8", "tool_digital_output": "UINT8",
+    "standard_analog_output_mask": "UINT8", "standard_analog_output_type": "UINT8",
+    "standard_analog_output_0": "DOUBLE", "standard_analog_output_1": "DOUBLE",
+    "external_force_torque": "VECTOR6D",
     "input_bit_registers0_to_31": "UINT32", "input_bit_registers32_to_63": "UINT32",
     **{f"input_int_register_{i}": "INT32" for i in range(48)},
     **{f"input_double_register_{i}": "DOUBLE" for i in range(48)},
@@ -250,7 +266,14 @@ def pack_setup_inputs(names: Sequence[str]) -> bytes:
 
 
 def pack_setup_reply(ptype: int, recipe_id: int, types: Sequence[str]) -> bytes:
-    return pack_packet(ptype, bytes([recipe_id & 0xFF]) + ",".join(types).encode("ascii"))
+    _check_recipe_id(recipe_id)
+    return pack_packet(ptype, bytes([recipe_id]) + ",".join(types).encode("ascii"))
+
+
+def _check_recipe_id(recipe_id: int) -> None:
+    """Ids travel as one byte; masking a larger one would alias another recipe (or 0, "refused")."""
+    if not 0 <= recipe_id <= MAX_RECIPE_ID:
+        raise RTDEProtocolError(f"recipe id {recipe_id} does not fit in one byte")
 
 
 def unpack_setup_reply(payload: bytes) -> tuple[int, list[str]]:
@@ -270,6 +293,7 @@ class Recipe:
     types: tuple[str, ...]
 
     def __post_init__(self) -> None:
+        _check_recipe_id(self.recipe_id)
         if len(self.names) != len(self.types):
             raise RTDEProtocolError("recipe has different numbers of names and types")
         for t in self.types:
