@@ -49,7 +49,7 @@ class Region:
         return bool(np.all(xy >= self.low - tol) and np.all(xy <= self.high + tol))
 
 
-def _free_body(spec, name, pos, geom_type, size, mass, rgba, friction=(0.9, 0.005, 0.0001)):
+def _free_body(spec, name, pos, geom_type, size, mass, rgba, friction=(0.9, 0.005, 0.0001), condim=4):
     body = spec.worldbody.add_body(name=name, pos=list(pos))
     body.add_freejoint(name=f"{name}_joint")
     g = body.add_geom(name=f"{name}_geom")
@@ -58,7 +58,7 @@ def _free_body(spec, name, pos, geom_type, size, mass, rgba, friction=(0.9, 0.00
     g.mass = mass
     g.rgba = rgba
     g.friction = list(friction)
-    g.condim = 4
+    g.condim = condim
     return body
 
 
@@ -189,7 +189,8 @@ class Push(Task):
 
     def add_objects(self, spec):
         _free_body(spec, "puck", (0.5, 0, self.puck_half_height), mujoco.mjtGeom.mjGEOM_CYLINDER,
-                   [self.puck_radius, self.puck_half_height], 0.15, BLUE, friction=(0.5, 0.005, 0.0001))
+                   [self.puck_radius, self.puck_half_height], 0.15, BLUE, friction=(0.5, 0.005, 0.0001),
+                   condim=6)
         _marker(spec, "target", 0.05, GREEN)
 
     def place(self, model, data, start, goal_xy):
