@@ -107,6 +107,7 @@ class SimRobot:
         self._finger_cmd = 0.0
         self._finger_rate = GRIPPER_SPEED
         self._stopped = False
+        self._pinned: tuple[np.ndarray, np.ndarray] | None = None  # (q, qd) set by brake_along
         # Velocity feed-forward: the servo's damping (-kv qd) makes a PD position servo trail a
         # moving target by (kv/kp) * velocity; leading the command by that much cancels it, as the
         # real controller's servo loop does. From the actuators' own gains: biasprm = (0, -kp, -kv).
@@ -152,6 +153,7 @@ class SimRobot:
         d.ctrl[ids.act] = self._q_cmd
         d.ctrl[ids.finger_act] = travel
         self._stopped = False
+        self._pinned = None
         self._wall_start = None
         mujoco.mj_forward(self.model, d)
 
@@ -164,7 +166,26 @@ class SimRobot:
                 raise RobotError(f"joint target is not a finite 6-vector: {q!r}")
             raise RobotError(f"joint target outside the limits: {np.round(q, 4).tolist()}")
         self._stopped = False
+        self._pinned = None
         self._q_goal = q
+
+    def brake_along(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Put the joints at (q, qd) of a stopj trajectory after the next step, then rest there.
+
+        A real controller's stopj is tracked to within encoder counts, and the arm then stays
+        still. The stand-in's PD servo would trail the trajectory and creep to rest for about half
+        a second (issue 16), so while braking the arm joints follow the trajectory exactly; the
+        fingers and the scene are still simulated. `servo_joints` hands the joints back.
+        """
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        if q.shape != (6,) or qd.shape != (6,) or not (np.isfinite(q).all() and np.isfinite(qd).all()):
+            raise RobotError(f"braking state is not two finite 6-vectors: {q!r}, {qd!r}")
+        if not ((q >= JOINT_LOWER) & (q <= JOINT_UPPER)).all():
+            raise RobotError(f"braking target outside the limits: {np.round(q, 4).tolist()}")
+        self._pinned = (q.copy(), qd.copy())
+        self._q_goal = q.copy()
+        self._q_cmd = q.copy()
 
     def servo_tcp(self, tcp: np.ndarray) -> None:
         try:
@@ -183,6 +204,7 @@ class SimRobot:
     def stop(self) -> None:
         """Hold the current position (the sim's stand-in for a controlled stop)."""
         self._stopped = True
+        self._pinned = None
         self._q_goal = self.data.qpos[self.ids.qpos].copy()
         self._q_cmd = self._q_goal.copy()
 
@@ -213,6 +235,15 @@ class SimRobot:
         d.ctrl[ids.act] = ctrl
         d.ctrl[ids.finger_act] = self._finger_cmd
         mujoco.mj_step(self.model, d)
+        if self._pinned is not None:
+            self._apply_pin(*self._pinned)
+
+    def _apply_pin(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Overwrite the arm joints' state with the braking trajectory's and update the poses."""
+        d, ids = self.data, self._fast
+        d.qpos[ids.qpos] = q
+        d.qvel[ids.qvel] = qd
+        mujoco.mj_kinematics(self.model, d)
 
     def sync(self) -> RobotState:
         self.step_physics()

@@ -33,7 +33,7 @@ from sgdapp.drivers.mock_ur.dashboard import (
 )
 from sgdapp.drivers.mock_ur.gripper import GripperEmulator
 from sgdapp.drivers.mock_ur.net import TcpServer
-from sgdapp.drivers.mock_ur.program import ProgramEmulator
+from sgdapp.drivers.mock_ur.program import Command, ProgramEmulator
 from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
 from sgdapp.drivers.ur5e import dh as ur5e_dh
 from sgdapp.drivers.ur5e import rtde_protocol as rp
@@ -292,11 +292,11 @@ class MockURController:
         with self._lock:
             self._apply_inputs(now)
             self._advance_modes(now)
-            q_cmd = self._command(now)
-            if q_cmd is not None:
+            cmd = self._command(now)
+            if cmd is not None:
                 try:
-                    self.backend.servo_joints(q_cmd)
-                    self._q_cmd = q_cmd
+                    self._drive(cmd)
+                    self._q_cmd = cmd.q
                 except (RobotError, ValueError) as exc:
                     # What a real controller does when a joint would leave its range.
                     log.warning("mock: backend refused a joint target (%s): protective stop", exc)
@@ -304,6 +304,8 @@ class MockURController:
             self.gripper.apply()
             self._prev_tcp = self._state.tcp
             self._state = self.backend.sync()
+            if self.program is not None:  # the arm's motion, for a stop before the next cycle too
+                self.program.observe(self._state.q, self._state.qd)
             self.gripper.step(self._state.gripper)
             self._tick += 1
             self._update_snapshot()
@@ -340,23 +342,35 @@ class MockURController:
             self.robot_mode = self._pending_mode[1]
             self._pending_mode = None
 
-    def _command(self, now: float) -> np.ndarray | None:
-        """The joint target for this cycle, or None to leave the backend alone."""
+    def _drive(self, cmd: Command) -> None:
+        """Send one cycle's command: a stopj trajectory exactly where the backend can follow one.
+
+        A real arm tracks its stopj trajectory to within encoder counts; a soft simulated servo
+        would trail it and creep to rest for hundreds of milliseconds.
+        """
+        brake = getattr(self.backend, "brake_along", None)
+        if cmd.qd is not None and brake is not None:
+            brake(cmd.q, cmd.qd)
+        else:
+            self.backend.servo_joints(cmd.q)
+
+    def _command(self, now: float) -> Command | None:
+        """The joint command for this cycle, or None to leave the backend alone."""
         prog = self.program
         if self.robot_mode != RUNNING:
-            return self._q_cmd  # brakes hold
+            return Command(self._q_cmd, servoing=False)  # brakes hold
         if prog is None:
-            return self._q_cmd
+            return Command(self._q_cmd, servoing=False)
         regs = prog.config.registers
         seq = int(self._inputs[f"input_int_register_{regs.seq}"])  # type: ignore[call-overload]
         mode = int(self._inputs[f"input_int_register_{regs.mode}"])  # type: ignore[call-overload]
         target = np.array([self._inputs[f"input_double_register_{i}"] for i in regs.targets], dtype=float)
         if not self._program_playing:
-            return prog.hold(now).q  # finish a safety deceleration, then stay
+            return prog.hold(now)  # finish the stop's deceleration, then stay
         cmd = prog.step(seq, mode, target, lambda p, qn: self._ik(pose_to_matrix(p), qn), now)
         self._outputs_regs[f"output_int_register_{regs.state}"] = int(prog.state)
         self._outputs_regs[f"output_int_register_{regs.echo}"] = int(prog.echo)
-        return cmd.q
+        return cmd
 
     def _update_snapshot(self) -> None:
         st = self._state
@@ -423,6 +437,8 @@ class MockURController:
     def _stop_program(self, why: str) -> None:
         if self._program_playing:
             log.info("mock: program stopped (%s)", why)
+            if self.program is not None and self.robot_mode == RUNNING:
+                self.program.stop()  # a moving arm brakes at the program's stopj deceleration
         self._program_playing = False
 
     def _serve_script(self, sock: socket.socket) -> None:

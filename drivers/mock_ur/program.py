@@ -20,10 +20,20 @@ class Command:
 
     q: np.ndarray  # joint target for this cycle
     servoing: bool  # True: a client target; False: holding or decelerating
+    qd: np.ndarray | None = None  # the stopj trajectory's joint velocity while braking, else None
+
+    @property
+    def braking(self) -> bool:
+        """The joints follow a stopj trajectory (or rest at its end) rather than a servo target."""
+        return self.qd is not None
 
 
 class Decelerator:
-    """stopj(a): slow the commanded joint motion to rest along its current direction."""
+    """stopj(a): slow the joint motion to rest along its current direction.
+
+    The leading joint (the fastest) slows at `decel` and the others in proportion, so every
+    joint stops in the same |v|/decel seconds, as stopj's `a` (of the leading axis) does.
+    """
 
     def __init__(self, q: np.ndarray, v: np.ndarray, decel: float) -> None:
         self.q = q.copy()
@@ -55,13 +65,38 @@ class ProgramEmulator:
         self._q_cmd = np.asarray(q_now, dtype=np.float64).copy()
         self._v_cmd = np.zeros(6)
         self._decel: Decelerator | None = None
+        self._braking = False  # the joints follow a stopj trajectory (or rest at its end)
+        self._actual: tuple[np.ndarray, np.ndarray] | None = None  # the arm's (q, qd), last seen
         self.servo_log: list[tuple[int, float]] = []  # (seq, monotonic time) when first servoed
         self._fresh_at: float | None = None
         self._last_now: float | None = None
 
+    def observe(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """The arm's measured joints, each cycle: stopj brakes the arm's motion, not the command's.
+
+        A client that stops writing leaves a stale target, on which the servo has already stopped
+        the command; the arm itself may still be moving (a physical servo lags its target).
+        """
+        self._actual = (np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64))
+
+    def _brake(self, decel: float) -> None:
+        """Start a stopj(decel) from the arm's measured motion (the command's when never measured)."""
+        q, v = self._actual if self._actual is not None else (self._q_cmd, self._v_cmd)
+        self._q_cmd, self._v_cmd = q.copy(), v.copy()
+        self._decel = Decelerator(q, v, decel)
+        self._braking = True
+
     def _halt(self, code: ProgramState) -> None:
         self.state = code
-        self._decel = Decelerator(self._q_cmd, self._v_cmd, self.config.stop_deceleration)
+        self._brake(self.config.stop_deceleration)
+
+    def stop(self) -> None:
+        """The program was stopped (dashboard stop or pause): brake at its stopj deceleration.
+
+        A safety stop's harder braking, already under way, is left alone.
+        """
+        if not self._braking:
+            self._brake(self.config.stop_deceleration)
 
     def hold(self, now: float) -> Command:
         """A cycle while the program is stopped: finish any braking, then stay."""
@@ -79,7 +114,8 @@ class ProgramEmulator:
                 self._decel = None
         else:
             self._v_cmd[:] = 0.0
-        return Command(self._q_cmd.copy(), servoing=False)
+        qd = self._v_cmd.copy() if self._braking else None
+        return Command(self._q_cmd.copy(), servoing=False, qd=qd)
 
     def step(self, seq: int, mode: int, target: np.ndarray,
              ik: Callable[[np.ndarray, np.ndarray], np.ndarray], now: float) -> Command:
@@ -110,7 +146,7 @@ class ProgramEmulator:
             return self._hold(dt)
         if mode == Mode.IDLE:
             if self.state == ProgramState.SERVOING:
-                self._decel = Decelerator(self._q_cmd, self._v_cmd, cfg.stop_deceleration)
+                self._brake(cfg.stop_deceleration)
             self.state = ProgramState.READY
             return self._hold(dt)
         if now - (self._fresh_at or now) > cfg.watchdog:
@@ -130,6 +166,7 @@ class ProgramEmulator:
             self._halt(ProgramState.HALT_LIMIT)
             return self._hold(dt)
         self._decel = None
+        self._braking = False
         self._v_cmd = (q - self._q_cmd) / dt
         self._q_cmd = q.copy()
         self.state = ProgramState.SERVOING
@@ -140,4 +177,4 @@ class ProgramEmulator:
 
     def protective_stop(self, decel: float) -> None:
         """Safety system stop: decelerate hard; the program is then stopped by the controller."""
-        self._decel = Decelerator(self._q_cmd, self._v_cmd, decel)
+        self._brake(decel)
