@@ -2,12 +2,17 @@
 
 Issue 16, section 3: on the MuJoCo backend a SIGKILLed client's arm took 144-210 ms to reach
 |qd| < 1e-3 rad/s and about 500 ms to reach 1e-6, because the stand-in's PD servo crept to rest
-after the program's stopj had ended on the command.
+after the program's stopj had ended on the command. The claim is now watchdog delay + braking at
+the program's deceleration, and it is measured here on both backends.
 """
 
 from __future__ import annotations
 
-from types import SimpleNamespace
+import importlib.util
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
 
 import numpy as np
 import pytest
@@ -166,3 +171,35 @@ def test_sim_robot_follows_a_braking_trajectory_exactly_then_rests() -> None:
     np.testing.assert_allclose(st.q, q, atol=1e-6)
     with pytest.raises(Exception, match="finite"):
         robot.brake_along(np.full(6, np.nan), np.zeros(6))
+
+
+@pytest.fixture
+def stop_time() -> Iterator[ModuleType]:
+    """benchmarks/stop_time.py, the measurement the docs quote, imported as a module."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "stop_time.py"
+    spec = importlib.util.spec_from_file_location("stop_time", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["stop_time"] = module
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("stop_time", None)
+
+
+TOLERANCE = 0.015  # s: the watchdog's 2 ms cycle, the probe's 2 ms sample, scheduling on a busy machine
+
+
+@pytest.mark.parametrize("backend", ["sim", "kinematic"])
+def test_killed_clients_arm_at_rest_within_watchdog_plus_braking(stop_time: ModuleType, backend: str) -> None:
+    """SIGKILL a client streaming the base joint at 0.3 rad/s, the mock in its own process, the
+    state read by ur_rtde's RTDEReceiveInterface (our RTDEClient where it cannot run): the arm is
+    at |qd| < 1e-3 and < 1e-6 rad/s within watchdog + v / stopj deceleration + 15 ms, and stays."""
+    if backend == "sim":
+        pytest.importorskip("mujoco")
+    probe, trials = stop_time.run(backend, 3, SPEED, "auto")
+    for t in trials:
+        assert t.speed == pytest.approx(SPEED, abs=0.02)
+        assert t.bound == pytest.approx(0.1 + SPEED / 15.0, abs=0.002)
+        for threshold in (1e-3, 1e-6):
+            assert t.rest[threshold] <= t.bound + TOLERANCE, (probe, threshold, t)
+        assert t.drift < 1e-9
