@@ -33,7 +33,7 @@ from sgdapp.drivers.mock_ur.dashboard import (
 )
 from sgdapp.drivers.mock_ur.gripper import GripperEmulator
 from sgdapp.drivers.mock_ur.net import TcpServer
-from sgdapp.drivers.mock_ur.program import Command, ProgramEmulator
+from sgdapp.drivers.mock_ur.program import ProgramEmulator
 from sgdapp.drivers.transforms import matrix_to_pose, pose_to_matrix
 from sgdapp.drivers.ur5e import dh as ur5e_dh
 from sgdapp.drivers.ur5e import rtde_protocol as rp
@@ -292,11 +292,11 @@ class MockURController:
         with self._lock:
             self._apply_inputs(now)
             self._advance_modes(now)
-            cmd = self._command(now)
-            if cmd is not None:
+            q_cmd = self._command(now)
+            if q_cmd is not None:
                 try:
-                    self._drive(cmd)
-                    self._q_cmd = cmd.q
+                    self._drive(q_cmd)
+                    self._q_cmd = q_cmd
                 except (RobotError, ValueError) as exc:
                     # What a real controller does when a joint would leave its range.
                     log.warning("mock: backend refused a joint target (%s): protective stop", exc)
@@ -342,35 +342,34 @@ class MockURController:
             self.robot_mode = self._pending_mode[1]
             self._pending_mode = None
 
-    def _drive(self, cmd: Command) -> None:
-        """Send one cycle's command: a stopj trajectory exactly where the backend can follow one.
-
-        A real arm tracks its stopj trajectory to within encoder counts; a soft simulated servo
-        would trail it and creep to rest for hundreds of milliseconds.
-        """
+    def _drive(self, q: np.ndarray) -> None:
+        """Send one cycle's joint target; our program's stopj trajectory exactly, where the backend
+        can follow one (a real arm tracks stopj to within encoder counts; a soft simulated servo
+        would trail it and creep to rest for hundreds of milliseconds)."""
+        cmd = self.program.take_command() if self.program is not None else None
         brake = getattr(self.backend, "brake_along", None)
-        if cmd.qd is not None and brake is not None:
-            brake(cmd.q, cmd.qd)
+        if cmd is not None and cmd.qd is not None and brake is not None:
+            brake(q, cmd.qd)
         else:
-            self.backend.servo_joints(cmd.q)
+            self.backend.servo_joints(q)
 
-    def _command(self, now: float) -> Command | None:
-        """The joint command for this cycle, or None to leave the backend alone."""
+    def _command(self, now: float) -> np.ndarray | None:
+        """The joint target for this cycle, or None to leave the backend alone."""
         prog = self.program
         if self.robot_mode != RUNNING:
-            return Command(self._q_cmd, servoing=False)  # brakes hold
+            return self._q_cmd  # brakes hold
         if prog is None:
-            return Command(self._q_cmd, servoing=False)
+            return self._q_cmd
         regs = prog.config.registers
         seq = int(self._inputs[f"input_int_register_{regs.seq}"])  # type: ignore[call-overload]
         mode = int(self._inputs[f"input_int_register_{regs.mode}"])  # type: ignore[call-overload]
         target = np.array([self._inputs[f"input_double_register_{i}"] for i in regs.targets], dtype=float)
         if not self._program_playing:
-            return prog.hold(now)  # finish the stop's deceleration, then stay
+            return prog.hold(now).q  # finish a safety deceleration, then stay
         cmd = prog.step(seq, mode, target, lambda p, qn: self._ik(pose_to_matrix(p), qn), now)
         self._outputs_regs[f"output_int_register_{regs.state}"] = int(prog.state)
         self._outputs_regs[f"output_int_register_{regs.echo}"] = int(prog.echo)
-        return cmd
+        return cmd.q
 
     def _update_snapshot(self) -> None:
         st = self._state

@@ -67,6 +67,7 @@ class ProgramEmulator:
         self._decel: Decelerator | None = None
         self._braking = False  # the joints follow a stopj trajectory (or rest at its end)
         self._actual: tuple[np.ndarray, np.ndarray] | None = None  # the arm's (q, qd), last seen
+        self._last: Command | None = None  # the latest command, until taken
         self.servo_log: list[tuple[int, float]] = []  # (seq, monotonic time) when first servoed
         self._fresh_at: float | None = None
         self._last_now: float | None = None
@@ -115,7 +116,19 @@ class ProgramEmulator:
         else:
             self._v_cmd[:] = 0.0
         qd = self._v_cmd.copy() if self._braking else None
-        return Command(self._q_cmd.copy(), servoing=False, qd=qd)
+        return self._emit(Command(self._q_cmd.copy(), servoing=False, qd=qd))
+
+    def _emit(self, cmd: Command) -> Command:
+        self._last = cmd
+        return cmd
+
+    def take_command(self) -> Command | None:
+        """The command this cycle produced, once: the controller reads its braking velocity.
+
+        None when the cycle produced none (the brakes held, the program was not asked).
+        """
+        cmd, self._last = self._last, None
+        return cmd
 
     def step(self, seq: int, mode: int, target: np.ndarray,
              ik: Callable[[np.ndarray, np.ndarray], np.ndarray], now: float) -> Command:
@@ -173,7 +186,7 @@ class ProgramEmulator:
         if fresh:
             self.servo_log.append((seq, now))
             del self.servo_log[:-5000]
-        return Command(q.copy(), servoing=True)
+        return self._emit(Command(q.copy(), servoing=True))
 
     def protective_stop(self, decel: float) -> None:
         """Safety system stop: decelerate hard; the program is then stopped by the controller."""
