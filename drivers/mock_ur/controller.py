@@ -307,7 +307,7 @@ class MockURController:
             q_cmd = self._command(now)
             if q_cmd is not None:
                 try:
-                    self.backend.servo_joints(q_cmd)
+                    self._drive(q_cmd)
                     self._q_cmd = q_cmd
                 except (RobotError, ValueError) as exc:
                     # What a real controller does when a joint would leave its range.
@@ -316,6 +316,8 @@ class MockURController:
             self.gripper.apply()
             self._prev_tcp = self._state.tcp
             self._state = self.backend.sync()
+            if self.program is not None:  # the arm's motion, for a stop before the next cycle too
+                self.program.observe(self._state.q, self._state.qd)
             self.gripper.step(self._state.gripper)
             self._tick += 1
             self._update_snapshot()
@@ -361,6 +363,17 @@ class MockURController:
         if self._pending_mode is not None and now >= self._pending_mode[0]:
             self.robot_mode = self._pending_mode[1]
             self._pending_mode = None
+
+    def _drive(self, q: np.ndarray) -> None:
+        """Send one cycle's joint target; our program's stopj trajectory exactly, where the backend
+        can follow one (a real arm tracks stopj to within encoder counts; a soft simulated servo
+        would trail it and creep to rest for hundreds of milliseconds)."""
+        cmd = self.program.take_command() if self.program is not None else None
+        brake = getattr(self.backend, "brake_along", None)
+        if cmd is not None and cmd.qd is not None and brake is not None:
+            brake(q, cmd.qd)
+        else:
+            self.backend.servo_joints(q)
 
     def _command(self, now: float) -> np.ndarray | None:
         """The joint target for this cycle, or None to leave the backend alone."""
@@ -475,6 +488,8 @@ class MockURController:
     def _stop_program(self, why: str) -> None:
         if self._program_playing:
             log.info("mock: program stopped (%s)", why)
+            if self.program is not None and self.robot_mode == RUNNING:
+                self.program.stop()  # a moving arm brakes at the program's stopj deceleration
         self._program_playing = False
 
     def _serve_script(self, sock: socket.socket) -> None:
