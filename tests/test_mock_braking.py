@@ -198,7 +198,9 @@ def test_killed_clients_arm_at_rest_within_watchdog_plus_braking(stop_time: Modu
         pytest.importorskip("mujoco")
     probe, trials = stop_time.run(backend, 3, SPEED, "auto")
     for t in trials:
-        assert t.speed == pytest.approx(SPEED, abs=0.02)
+        # A client starved on a loaded machine streams slower than it asks (0.19 rad/s at load 8):
+        # braking from a lower speed only ends sooner, so the bound for SPEED still holds.
+        assert 0.5 * SPEED <= t.speed <= SPEED + 0.02
         assert t.bound == pytest.approx(0.1 + SPEED / 15.0, abs=0.002)
         for threshold in (1e-3, 1e-6):
             assert t.rest[threshold] <= t.bound + TOLERANCE, (probe, threshold, t)
