@@ -14,7 +14,9 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 PROFILE = "sgdapp"
@@ -25,6 +27,9 @@ BASE_FRAME = "base"
 TCP_FRAME = "tcp"
 CAMERA_FRAME = "camera_color_optical_frame"
 FINGER_FRAMES = ("fingertip_left", "fingertip_right")
+REFERENCE_FRAME = "sgp_reference"
+"""The frame the policy's cloud is expressed in (SGP's gripper-centred reference frame of the
+newest observation); /policy/tf places it in the base frame at every policy call."""
 JOINT_NAMES = (
     "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
     "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
@@ -82,8 +87,19 @@ GRIPPER = ChannelSpec("/gripper", "sgdapp.Gripper", "json", True, json_schema=GR
 ACTION = ChannelSpec("/action", "sgdapp.Action", "json", True, json_schema=ACTION_SCHEMA)
 EVENTS = ChannelSpec("/events", "sgdapp.Event", "json", False, json_schema=EVENT_SCHEMA)
 LABELS = ChannelSpec("/labels", "foxglove.RawImage", "protobuf", True, RawImage)
+# What the policy saw and chose (policy rollouts only). Messages carry the frame index of the
+# step they belong to as their sequence, like the per-step channels, but the first three exist
+# only on the steps where the policy was asked for a chunk.
+POLICY_CLOUD = ChannelSpec("/policy/cloud", "foxglove.PointCloud", "protobuf", True, PointCloud)
+POLICY_FRAME = ChannelSpec("/policy/tf", "foxglove.FrameTransforms", "protobuf", True, FrameTransforms)
+POLICY_CHUNK = ChannelSpec("/policy/chunk", "foxglove.PosesInFrame", "protobuf", True, PosesInFrame)
+POLICY_TARGET = ChannelSpec("/policy/target", "foxglove.PoseInFrame", "protobuf", True, PoseInFrame)
 
-ALL = (COLOR, DEPTH, CALIBRATION, TF, JOINTS, TCP, GRIPPER, ACTION, EVENTS, LABELS)
+RECORDED = (COLOR, DEPTH, CALIBRATION, TF, JOINTS, TCP, GRIPPER, ACTION, EVENTS, LABELS)
+"""Registered in every file when it is opened."""
+POLICY = (POLICY_CLOUD, POLICY_FRAME, POLICY_CHUNK, POLICY_TARGET)
+"""Registered on first use, so demos carry no empty policy channels."""
+ALL = RECORDED + POLICY
 BY_TOPIC = {c.topic: c for c in ALL}
 # Channels a step must have to count as a frame; action and labels are optional.
 REQUIRED_PER_STEP = (COLOR, DEPTH, CALIBRATION, TF, JOINTS, TCP, GRIPPER)

@@ -16,7 +16,10 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from sgdapp.drivers.interfaces import SgdappError
 from sgdapp.recorder import channels as ch
@@ -163,6 +166,52 @@ def encode_tcp(tcp: np.ndarray, t: float) -> bytes:
     return msg.SerializeToString()
 
 
+# The policy's cloud: x, y, z as float32 and the SGP category as uint8, packed (13 bytes a point).
+# Foxglove colours a cloud by any named field; Rerun's MCAP importer reads the positions.
+CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("category", "u1")])
+_CLOUD_FIELDS = (("x", 0, PackedElementField.FLOAT32), ("y", 4, PackedElementField.FLOAT32),
+                 ("z", 8, PackedElementField.FLOAT32), ("category", 12, PackedElementField.UINT8))
+
+
+def encode_point_cloud(points: np.ndarray, categories: np.ndarray, t: float, frame_id: str) -> bytes:
+    """A foxglove.PointCloud of (N, 3) points in `frame_id` with a `category` field per point."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    cats = np.asarray(categories).reshape(-1)
+    if len(cats) != len(pts):
+        raise ValueError(f"{len(pts)} points but {len(cats)} categories")
+    if cats.size and (cats.min() < 0 or cats.max() > 255):
+        raise ValueError("categories must lie in 0..255")
+    packed = np.empty(len(pts), CLOUD_DTYPE)
+    packed["x"], packed["y"], packed["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    packed["category"] = cats
+    msg = PointCloud(frame_id=frame_id, point_stride=CLOUD_DTYPE.itemsize, data=packed.tobytes())
+    for name, offset, kind in _CLOUD_FIELDS:
+        msg.fields.add(name=name, offset=offset, type=kind)
+    msg.pose.orientation.w = 1.0
+    _set_stamp(msg, t)
+    return msg.SerializeToString()
+
+
+def encode_frame(t: float, parent: str, child: str, T_parent_child: np.ndarray) -> bytes:
+    """foxglove.FrameTransforms with one transform: where `child` sits in `parent`."""
+    msg = FrameTransforms()
+    tr = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
+    _set_stamp(tr, t)
+    T = np.asarray(T_parent_child, dtype=np.float64)
+    tr.translation.x, tr.translation.y, tr.translation.z = (float(v) for v in T[:3, 3])
+    tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w = quat_from_matrix(T[:3, :3])
+    return msg.SerializeToString()
+
+
+def encode_poses(poses: np.ndarray, t: float, frame_id: str = ch.BASE_FRAME) -> bytes:
+    """foxglove.PosesInFrame of (N, 4, 4) poses."""
+    msg = PosesInFrame(frame_id=frame_id)
+    _set_stamp(msg, t)
+    for T in np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4):
+        _set_pose(msg.poses.add(), T)
+    return msg.SerializeToString()
+
+
 def encode_json(obj: dict) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
@@ -223,6 +272,38 @@ def decode_joints(data: bytes) -> np.ndarray:
 def decode_tcp(data: bytes) -> np.ndarray:
     msg = _parse(PoseInFrame, data)
     return _pose_matrix(msg.pose.position, msg.pose.orientation)
+
+
+def decode_point_cloud(data: bytes) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """(points (N, 3) float32, categories (N,) or None, frame_id) of a foxglove.PointCloud;
+    any field layout with float32 x, y, z is read, as written by other tools too."""
+    msg = _parse(PointCloud, data)
+    stride = int(msg.point_stride)
+    fields = {f.name: f for f in msg.fields}
+    if stride <= 0 or len(msg.data) % stride:
+        raise DecodeError(f"point cloud data is {len(msg.data)} bytes, not a multiple of its stride {stride}")
+    if any(fields.get(k) is None or fields[k].type != PackedElementField.FLOAT32 for k in "xyz"):
+        raise DecodeError("point cloud has no float32 x, y, z fields")
+    raw = np.frombuffer(msg.data, np.uint8).reshape(-1, stride)
+    pts = np.stack([raw[:, fields[k].offset:fields[k].offset + 4].copy().view("<f4")[:, 0] for k in "xyz"], axis=1)
+    cat = fields.get("category")
+    cats = None if cat is None or cat.type != PackedElementField.UINT8 else raw[:, cat.offset].astype(np.int64)
+    return pts, cats, msg.frame_id
+
+
+def decode_frame(data: bytes) -> tuple[str, str, np.ndarray]:
+    """(parent, child, 4x4) of the first transform of a foxglove.FrameTransforms."""
+    msg = _parse(FrameTransforms, data)
+    if not msg.transforms:
+        raise DecodeError("frame transforms message has no transform")
+    tr = msg.transforms[0]
+    return tr.parent_frame_id, tr.child_frame_id, _pose_matrix(tr.translation, tr.rotation)
+
+
+def decode_poses(data: bytes) -> np.ndarray:
+    """(N, 4, 4) poses of a foxglove.PosesInFrame."""
+    msg = _parse(PosesInFrame, data)
+    return np.array([_pose_matrix(p.position, p.orientation) for p in msg.poses]).reshape(-1, 4, 4)
 
 
 def decode_json(data: bytes) -> dict:

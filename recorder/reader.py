@@ -62,6 +62,19 @@ class EpisodeArrays:
         return len(self.t)
 
 
+@dataclass(frozen=True)
+class PolicyStep:
+    """One policy call as logged: the cloud in the reference frame, where that frame sat, and the
+    predicted horizon as TCP poses (None where that part was not logged)."""
+
+    index: int  # the frame (step) it belongs to
+    t: float
+    T_base_reference: np.ndarray  # (4, 4)
+    points: np.ndarray | None  # (N, 3) in the reference frame
+    categories: np.ndarray | None  # (N,)
+    chunk: np.ndarray | None  # (H, 4, 4), base frame
+
+
 def _json_value(text: str) -> Any:
     try:
         return json.loads(text)
@@ -241,6 +254,51 @@ class EpisodeReader:
         return Step(index=i, t=c["t"], rgb=rgb, depth=depth, K=c["K"], T_base_camera=c["T_base_camera"],
                     q=c["q"], tcp=c["tcp"], gripper=c["gripper"], h=c["h"],
                     labels=None if labels is None else labels.astype(np.int32), action=c["action"])
+
+    # -- what the policy saw (policy rollouts) ---------------------------------------------
+    @property
+    def has_policy_view(self) -> bool:
+        return any(self._per_step[s.topic] for s in ch.POLICY)
+
+    def frame_times(self) -> np.ndarray:
+        """(T,) device time of every frame, s."""
+        return np.array([self._time(seq) for seq in self._frames])
+
+    def _frame_index(self) -> dict[int, int]:
+        return {seq: i for i, seq in enumerate(self._frames)}
+
+    def policy_steps(self) -> list[PolicyStep]:
+        """Every logged policy call on a complete frame, in order (empty for demos)."""
+        index = self._frame_index()
+        out = []
+        for seq in sorted(self._per_step[ch.POLICY_FRAME.topic]):
+            i = index.get(seq)
+            if i is None:
+                continue
+            data = self._payload(ch.POLICY_FRAME.topic, seq)
+            _, _, T = self._decode(i, ch.POLICY_FRAME.topic, codec.decode_frame, data)
+            points = cats = chunk = None
+            cloud = self._payload(ch.POLICY_CLOUD.topic, seq)
+            if cloud is not None:
+                points, cats, _ = self._decode(i, ch.POLICY_CLOUD.topic, codec.decode_point_cloud, cloud)
+            poses = self._payload(ch.POLICY_CHUNK.topic, seq)
+            if poses is not None:
+                chunk = self._decode(i, ch.POLICY_CHUNK.topic, codec.decode_poses, poses)
+            t = self._per_step[ch.POLICY_FRAME.topic][seq].log_time * 1e-9
+            out.append(PolicyStep(i, t, T, points, cats, chunk))
+        return out
+
+    def targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """(frame indices (M,), TCP targets (M, 4, 4)) executed after those frames."""
+        index = self._frame_index()
+        idx, poses = [], []
+        for seq in sorted(self._per_step[ch.POLICY_TARGET.topic]):
+            i = index.get(seq)
+            if i is not None:
+                idx.append(i)
+                poses.append(self._decode(i, ch.POLICY_TARGET.topic, codec.decode_tcp,
+                                          self._payload(ch.POLICY_TARGET.topic, seq)))
+        return np.asarray(idx, dtype=np.int64), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
 
     def color_encoded(self, i: int) -> tuple[str, bytes]:
         """(format, bytes) of frame i's compressed colour image, undecoded (for viewers)."""

@@ -3,6 +3,9 @@
 `rerun mcap convert` reads our files too, but turns depth into a plain image and JSON into
 blobs; decoding here lets the viewer show a placed pinhole camera, metric depth, the
 back-projected cloud coloured by label, the TCP path and plots of joints, gripper and actions.
+Policy rollouts also show what the policy saw and chose, under `world/policy`: its SGP cloud
+coloured by category, placed by its reference frame; the predicted horizon as TCP positions;
+the executed targets.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ class ReplayConfig:
     point_stride: int = 2
     max_depth_m: float = 5.0
     log_points: bool = True
+    log_policy: bool = True  # the policy's view, where the episode has one
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, T_base_camera: np.ndarray, stride: int = 1,
@@ -93,6 +97,8 @@ def log_episode(ep: EpisodeReader, rec: rr.RecordingStream, prefix: str = "",
             for k, val in zip(("dx", "dy", "dz", "gripper"), a, strict=True):
                 rec.log(f"{p}action/{k}", rr.Scalars(float(val)))
             rec.log(f"{p}action/dyaw", rr.Scalars(float(arrs.delta_yaw[i])))
+    if cfg.log_policy and ep.has_policy_view:
+        log_policy_view(ep, rec, p, t0)
     for evt in ep.events():
         t = float(evt.get("timestamp", t0)) - t0
         rec.set_time(TIMELINE, duration=max(t, 0.0))
@@ -102,6 +108,35 @@ def log_episode(ep: EpisodeReader, rec: rr.RecordingStream, prefix: str = "",
         level = rr.TextLogLevel.WARN if name in ("discard", "drop") else rr.TextLogLevel.INFO
         rec.log(f"{p}events", rr.TextLog(f"{name} {detail}" if detail else name, level=level))
     return n
+
+
+def log_policy_view(ep: EpisodeReader, rec: rr.RecordingStream, p: str, t0: float) -> None:
+    """The policy's clouds, predicted chunks and executed targets, at the frames they belong to."""
+    root = f"{p}world/policy"
+    rec.log(root, rr.AnnotationContext(
+        [rr.AnnotationInfo(id=i, label="background" if i == 0 else f"category {i}", color=c)
+         for i, c in enumerate(_PALETTE)]), static=True)
+    times = ep.frame_times()
+    for step in ep.policy_steps():
+        rec.set_time(TIMELINE, duration=step.t - t0)
+        rec.set_time(FRAME_TIMELINE, sequence=step.index)
+        T = step.T_base_reference
+        rec.log(f"{root}/reference", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
+                rr.TransformAxes3D(axis_length=0.03))
+        if step.points is not None:
+            cats = step.categories if step.categories is not None else np.zeros(len(step.points), np.int64)
+            rec.log(f"{root}/reference/cloud", rr.Points3D(step.points, class_ids=cats, radii=0.003))
+        if step.chunk is not None:
+            xyz = step.chunk[:, :3, 3]
+            rec.log(f"{root}/chunk", rr.Points3D(xyz, colors=[(0, 200, 255)], radii=0.006))
+            rec.log(f"{root}/chunk/path", rr.LineStrips3D([xyz], colors=[(0, 200, 255)]))
+    idx, targets = ep.targets()
+    if len(idx):
+        rec.log(f"{root}/target_path", rr.LineStrips3D([targets[:, :3, 3]], colors=[(255, 80, 0)]), static=True)
+    for i, T in zip(idx, targets, strict=True):
+        rec.set_time(TIMELINE, duration=float(times[i]) - t0)
+        rec.set_time(FRAME_TIMELINE, sequence=int(i))
+        rec.log(f"{root}/target", rr.Points3D([T[:3, 3]], colors=[(255, 80, 0)], radii=0.006))
 
 
 def save_rrd(episodes: list[tuple[str, Path]], out: str | Path, application_id: str = "sgdapp",

@@ -98,6 +98,26 @@ class WriteReport:
     success: bool | None
     writer_cpu_s: float
     bytes: int
+    policy_dropped: int = 0
+    """Policy-view and target messages left out: their step was dropped, or the queue was full."""
+
+
+@dataclass(frozen=True)
+class PolicyRecord:
+    """What the policy saw and predicted at one call, as the episode file keeps it.
+
+    The cloud stays in the policy's own reference frame (that is what the network was fed);
+    `T_base_reference` places that frame, so any viewer can draw it over the scene.
+    """
+
+    T_base_reference: np.ndarray
+    """(4, 4) pose of the reference frame in the base frame."""
+    points: np.ndarray | None = None
+    """(N, 3) float32 in the reference frame; None leaves the cloud out."""
+    categories: np.ndarray | None = None
+    """(N,) SGP category index of each point (0 background, 1..n objects, then the robot)."""
+    chunk: np.ndarray | None = None
+    """(H, 4, 4) TCP poses of the predicted horizon, base frame; None leaves it out."""
 
 
 _STOP = object()
@@ -123,6 +143,8 @@ class EpisodeWriter:
         self._success_logged = False
         self._unreported_drops = 0
         self._cpu = 0.0
+        self._last_step_queued = False
+        self._policy_dropped = 0
         self._q: queue.Queue = queue.Queue(maxsize=self.config.queue_size)
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[self.config.compression]
@@ -135,9 +157,9 @@ class EpisodeWriter:
         self._mcap = Writer(self._fh, chunk_size=self.config.chunk_bytes, compression=comp)
         self._mcap.start(profile=ch.PROFILE, library=f"sgdapp {info.app_version}")
         self._ids: dict[str, int] = {}
-        for spec in ch.ALL:
-            sid = self._mcap.register_schema(spec.schema, ch.schema_encoding(spec), ch.schema_bytes(spec))
-            self._ids[spec.topic] = self._mcap.register_channel(spec.topic, spec.encoding, sid)
+        self._schema_ids: dict[str, int] = {}
+        for spec in ch.RECORDED:
+            self._register(spec)
         self._mcap.add_metadata("sgdapp.recording", metadata_record(
             {"started_utc": _dt.datetime.now(_dt.UTC).isoformat(), **info.to_json_dict()}))
         self._fh.flush()
@@ -175,11 +197,13 @@ class EpisodeWriter:
         if self._first_t is None:
             self._first_t = t
         self._last_t = t
+        self._last_step_queued = False
         try:
             if self.config.block_when_full:
                 self._q.put(item)
             else:
                 self._q.put_nowait(item)
+            self._last_step_queued = True
         except queue.Full:
             self._dropped += 1
             self._unreported_drops += 1
@@ -192,6 +216,48 @@ class EpisodeWriter:
                 self._unreported_drops = 0
             except queue.Full:
                 pass
+        return True
+
+    def write_policy(self, record: PolicyRecord) -> bool:
+        """Attach what the policy saw and predicted to the step last written. False if left out."""
+        T = np.array(record.T_base_reference, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise self._fail(f"policy reference frame must be a finite 4x4, got {T.shape}")
+        points = cats = chunk = None
+        if record.points is not None:
+            points = np.array(record.points, dtype=np.float32).reshape(-1, 3)
+            cats = np.zeros(len(points), np.uint8) if record.categories is None else np.array(record.categories)
+            if cats.shape != (len(points),):
+                raise self._fail(f"policy cloud has {len(points)} points but {cats.shape} categories")
+        if record.chunk is not None:
+            chunk = np.array(record.chunk, dtype=np.float64).reshape(-1, 4, 4)
+        return self._attach(("policy", T, points, cats, chunk))
+
+    def write_target(self, pose: np.ndarray) -> bool:
+        """Attach the TCP target executed for the step last written (4x4, base frame)."""
+        T = np.array(pose, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise self._fail(f"target must be a finite 4x4, got {T.shape}")
+        return self._attach(("target", T))
+
+    def _attach(self, payload: tuple) -> bool:
+        """Queue a message that belongs to the last step; left out (and counted) when that step
+        was dropped, so nothing lands on the wrong frame, or when the queue is full."""
+        self._raise_pending()
+        if self._closed:
+            raise self._fail("episode is already closed")
+        if not self._last_step_queued or self._last_t is None:
+            self._policy_dropped += 1
+            return False
+        item = (payload[0], self._last_t, *payload[1:])
+        try:
+            if self.config.block_when_full:
+                self._q.put(item)
+            else:
+                self._q.put_nowait(item)
+        except queue.Full:
+            self._policy_dropped += 1
+            return False
         return True
 
     def event(self, name: str, t: float | None = None, **detail: Any) -> None:
@@ -223,8 +289,11 @@ class EpisodeWriter:
                 log.warning("%s: %d of %d steps were dropped (writer queue full)",
                             self.path.name, self._dropped, self._submitted)
             duration = 0.0 if self._first_t is None else float(self._last_t - self._first_t)
+            if self._policy_dropped:
+                log.warning("%s: %d policy-view/target message(s) left out", self.path.name, self._policy_dropped)
             fields = {**self.info.to_json_dict(), "success": success, "frames": self._written,
-                      "dropped_frames": self._dropped, "duration": duration, "complete": True,
+                      "dropped_frames": self._dropped, "dropped_policy_messages": self._policy_dropped,
+                      "duration": duration, "complete": True,
                       "note": note, "closed_utc": _dt.datetime.now(_dt.UTC).isoformat()}
             self._mcap.add_metadata(ch.METADATA_NAME, metadata_record(fields))
             self._mcap.finish()
@@ -233,7 +302,7 @@ class EpisodeWriter:
         finally:
             self._fh.close()
         return WriteReport(self.path, self._written, self._dropped, duration, success, self._cpu,
-                           self.path.stat().st_size)
+                           self.path.stat().st_size, self._policy_dropped)
 
     def abort(self) -> None:
         """Stop without a summary (the file stays readable up to its last chunk)."""
@@ -330,9 +399,36 @@ class EpisodeWriter:
                     self._mcap.flush()
             self._cpu += time.thread_time() - c0
 
+    def _register(self, spec: ch.ChannelSpec) -> int:
+        """The channel id of `spec`, registering it (and its schema, once) on first use."""
+        if spec.topic not in self._ids:
+            sid = self._schema_ids.get(spec.schema)
+            if sid is None:
+                sid = self._schema_ids[spec.schema] = self._mcap.register_schema(
+                    spec.schema, ch.schema_encoding(spec), ch.schema_bytes(spec))
+            self._ids[spec.topic] = self._mcap.register_channel(spec.topic, spec.encoding, sid)
+        return self._ids[spec.topic]
+
     def _msg(self, topic: str, t: float, seq: int, data: bytes) -> None:
         ns = max(0, round(t * 1e9))
         self._mcap.add_message(self._ids[topic], log_time=ns, data=data, publish_time=ns, sequence=seq)
+
+    def _handle_policy(self, item: tuple) -> None:
+        """Policy-view and target messages, numbered with the frame of the step they follow."""
+        i = self._written - 1
+        if item[0] == "target":
+            _, t, T = item
+            self._register(ch.POLICY_TARGET)
+            self._msg(ch.POLICY_TARGET.topic, t, i, codec.encode_tcp(T, t))
+            return
+        _, t, T, points, cats, chunk = item
+        for spec in (ch.POLICY_FRAME, ch.POLICY_CLOUD, ch.POLICY_CHUNK):
+            self._register(spec)
+        self._msg(ch.POLICY_FRAME.topic, t, i, codec.encode_frame(t, ch.BASE_FRAME, ch.REFERENCE_FRAME, T))
+        if points is not None:
+            self._msg(ch.POLICY_CLOUD.topic, t, i, codec.encode_point_cloud(points, cats, t, ch.REFERENCE_FRAME))
+        if chunk is not None:
+            self._msg(ch.POLICY_CHUNK.topic, t, i, codec.encode_poses(chunk, t, ch.BASE_FRAME))
 
     def _handle(self, item: tuple) -> None:
         if item[0] == "event":
@@ -341,6 +437,9 @@ class EpisodeWriter:
                 {"timestamp": t, "event": name, "frame": self._written, "detail": detail}))
             if self._unflushed_since_t is None:
                 self._unflushed_since_t = t
+            return
+        if item[0] in ("policy", "target"):
+            self._handle_policy(item)
             return
         _, t, rgb, depth, K, Tbc, q, qd, tcp, grip, h, labels, action = item
         i, cfg = self._written, self.config

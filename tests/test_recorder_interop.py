@@ -52,7 +52,7 @@ def episode(tmp_path_factory) -> Path:
 def test_rerun_mcap_check_passes(episode):
     res = subprocess.run([rerun_bin(), "mcap", "check", str(episode)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
-    for spec in ch.ALL:
+    for spec in ch.RECORDED:  # a demo: the policy channels are registered only by rollouts
         assert re.search(rf"ok\s+\d+\s+\d+\s+{re.escape(spec.topic)}\b", res.stdout), spec.topic
 
 
