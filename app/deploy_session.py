@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sgdapp.app.eval_logging import PolicyViewLog, log_step, log_target
 from sgdapp.app.hardware import Rig
 from sgdapp.app.masking import TrackingLabeler, obs_frame
 from sgdapp.app.rig_env import HaltedError, RigEnv
@@ -57,6 +58,7 @@ class DeployOptions:
     seed: int = 0
     log_dir: Path | None = None
     extra_steps: int = 0
+    log_policy_view: bool = True  # the log also keeps the policy's clouds, chunks and targets
 
 
 class DeploySession:
@@ -231,18 +233,23 @@ class DeploySession:
         opts = self.options
         started = time.monotonic()
         self._publish(mode="running", step=0, message="running: space stops the arm")
+        view_log = PolicyViewLog.from_flag(opts.log_policy_view)
 
         def on_step(rec: StepRecord) -> None:
             if writer is not None:
-                writer.write(rec.obs, rec.action, qd=rec.obs.extras.get("qd"))
+                log_step(writer, rec, view_log)
             poll = rec.step % 10 == 0 and self.rig.kind != "sim"  # the dashboard is slow: 1 Hz is plenty
             status = self._robot_status() if poll else self.snapshot.robot_status
             self._publish(obs=rec.obs, labels=rec.obs.labels, step=rec.step + 1, robot_status=status,
                           message=f"running {time.monotonic() - started:5.1f} s: space stops the arm")
 
+        def after_step(rec: StepRecord) -> None:
+            if writer is not None:
+                log_target(writer, rec, view_log)
+
         result = run_episode(self.env, self.policy, labeler, self.env.observe(),
                              EpisodeSettings(max_steps=opts.max_steps, extra_steps=opts.extra_steps),
-                             on_step=on_step, should_stop=self.halted.is_set)
+                             on_step=on_step, should_stop=self.halted.is_set, after_step=after_step)
         if self.halted.is_set() and (result.error is None or isinstance(result.fault, HaltedError)):
             result.error = "stopped by the operator"
         return result

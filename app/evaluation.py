@@ -120,10 +120,12 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
              n_objects: int = 1, on_step: EpisodeHook | None = None,
              on_episode: Callable[[EpisodeReport], None] | None = None,
              episode_started: Callable[[int, E], None] | None = None,
-             episode_finished: Callable[[int, E, EpisodeReport], None] | None = None) -> EvalReport:
+             episode_finished: Callable[[int, E, EpisodeReport], None] | None = None,
+             after_step: EpisodeHook | None = None) -> EvalReport:
     """Roll `policy` out in `env` on `settings.episodes` fresh evaluation seeds (never demo seeds).
 
     `n_objects` is how many objects the click masks segment. The caller owns (and closes) `env`.
+    `on_step` and `after_step` are `run_episode`'s hooks, told the seed.
     """
     seeds = eval_seeds(settings.seed, settings.episodes)
     reports: list[EpisodeReport] = []
@@ -141,7 +143,9 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
             if on_step is not None:
                 on_step(s, rec)
 
-        res = run_episode(env, policy, make_labeler(settings.masks, n_objects), first, settings.loop, on_step=hook)
+        executed = None if after_step is None else (lambda rec, s=seed: after_step(s, rec))
+        res = run_episode(env, policy, make_labeler(settings.masks, n_objects), first, settings.loop, on_step=hook,
+                          after_step=executed)
         ms = sorted(res.policy_ms)
         failure = None
         if not res.success and state is not None:

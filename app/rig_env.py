@@ -119,6 +119,8 @@ class RigEnv:
         config = sim_streamer_config(period, box) if rig.kind == "sim" else StreamerConfig(period=period, box=box)
         self.streamer = MotionStreamer(config, rig.robot.state().tcp)
         self.steps = 0
+        self.last_target: np.ndarray | None = None
+        """The TCP target (4x4, base frame) the last `step` executed; None when it moved nothing."""
         self.warning = ""
         self._loop: ServoLoop | None = None
         if rig.kind == "sim" and rig.env is not None and rig.env.seed is None:
@@ -147,9 +149,11 @@ class RigEnv:
 
     def step(self, action: Action) -> Observation:
         """One control step. A halt ends it early with the arm stopped (then `done` is true)."""
+        self.last_target = None
         if not self.dry_run and not self.halted.is_set():
             try:
                 self._move(action)
+                self.last_target = self.streamer.target_pose()
             except HaltedError:  # the operator's stop, not a fault: the arm is stopped, the episode over
                 self._end_stream()
         self.steps += 1

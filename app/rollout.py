@@ -31,6 +31,48 @@ class ChunkPolicy(Protocol):
     def act(self, history: list[Observation]) -> list[Action]: ...
 
 
+@dataclass(frozen=True)
+class PolicyView:
+    """What the policy saw and predicted at one call, for logs and viewers: the newest
+    observation's SGP cloud in its reference frame, where that frame sat, the whole horizon."""
+
+    points: np.ndarray
+    """(N, 3) in the reference frame."""
+    categories: np.ndarray
+    """(N,) SGP category of each point (0 background, 1..n objects, then the robot if kept)."""
+    T_base_reference: np.ndarray
+    """(4, 4) the reference frame in the base frame."""
+    horizon: np.ndarray
+    """(H, action_dim) the predicted actions [dx, dy, dz, gripper, (dyaw)], base frame; the
+    first ones are the chunk executed."""
+
+    def chunk_poses(self, tcp: np.ndarray) -> np.ndarray:
+        """(H, 4, 4) TCP poses the horizon leads to from `tcp`, deltas accumulated as predicted
+        (before the executor's per-step clip and workspace clamp, which the targets show)."""
+        tcp = np.asarray(tcp, dtype=np.float64)
+        d = np.cumsum(np.asarray(self.horizon, dtype=np.float64)[:, :3], axis=0)
+        yaw = np.cumsum(self.horizon[:, 4]) if self.horizon.shape[1] > 4 else np.zeros(len(d))
+        poses = np.tile(np.eye(4), (len(d), 1, 1))
+        c, s = np.cos(yaw), np.sin(yaw)
+        rz = np.zeros((len(d), 3, 3))
+        rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+        poses[:, :3, :3] = rz @ tcp[:3, :3]
+        poses[:, :3, 3] = tcp[:3, 3] + d
+        return poses
+
+
+class ViewablePolicy(Protocol):
+    """An optional hook of a `ChunkPolicy`: what its last `act` saw and predicted."""
+
+    def last_view(self) -> PolicyView | None: ...
+
+
+def policy_view(policy: object) -> PolicyView | None:
+    """The policy's view of its last call, for policies that offer one; None for the rest."""
+    hook = getattr(policy, "last_view", None)
+    return hook() if callable(hook) else None
+
+
 def observation_arrays(obs: Observation) -> dict[str, np.ndarray | None]:
     """The arrays sgdapp.policy takes for one step."""
     return {"depth": obs.depth, "labels": obs.labels, "K": obs.K, "T_base_camera": obs.T_base_camera, "h": obs.h}
@@ -60,6 +102,18 @@ class PolicyAdapter:
             raise ValueError(f"policy chunk has shape {chunk.shape} or is not finite")
         return [Action(row[:3].copy(), float(row[3]), float(row[4]) if len(row) > 4 else 0.0, "policy")
                 for row in chunk]
+
+    def last_view(self) -> PolicyView | None:
+        """The newest cloud and the full horizon of the last `act`, as the policy kept them
+        (nothing is built again)."""
+        clouds = getattr(self.policy, "last_clouds", None)
+        horizon = getattr(self.policy, "last_horizon", None)
+        if not clouds or horizon is None:
+            return None
+        c = clouds[-1]
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = c.rotation, c.origin
+        return PolicyView(c.points, c.labels, T, np.asarray(horizon))
 
 
 def load_policy(checkpoint: str, device: str = "auto", seed: int = 0, threads: int = 1,
@@ -107,6 +161,11 @@ class StepRecord:
     step: int
     obs: Observation
     action: Action | None
+    view: PolicyView | None = None
+    """Set on the steps where the policy was asked for a chunk (policies with `last_view`)."""
+    target: np.ndarray | None = None
+    """The TCP target the env executed for this step (4x4), filled in before `after_step`
+    by envs that expose `last_target`."""
 
 
 @dataclass
@@ -128,11 +187,14 @@ def _with_labels(obs: Observation, labels: np.ndarray) -> Observation:
 def run_episode(env: Env, policy: ChunkPolicy, labeler: Labeler, first: Observation,
                 settings: EpisodeSettings = EpisodeSettings(),
                 on_step: Callable[[StepRecord], None] | None = None,
-                should_stop: Callable[[], bool] | None = None) -> RolloutResult:
+                should_stop: Callable[[], bool] | None = None,
+                after_step: Callable[[StepRecord], None] | None = None) -> RolloutResult:
     """Run the policy from `first` (the observation after `env.reset`) until success, the step
     limit, a stop request or a fault; `env.end_episode` is called in every case.
 
-    `on_step` sees every observation with the action chosen for it (for logging and the live view).
+    `on_step` sees every observation with the action chosen for it (for logging and the live view),
+    before the env moves; `after_step` sees the same record once the step was executed, with its
+    target (steps that fault never get there).
     """
     policy.reset()
     history: deque[Observation] = deque(maxlen=max(1, policy.n_obs_steps))
@@ -150,6 +212,7 @@ def run_episode(env: Env, policy: ChunkPolicy, labeler: Labeler, first: Observat
             history.append(obs)
             while len(history) < (history.maxlen or 1):  # pad at the start of an episode
                 history.appendleft(history[0])
+            view = None
             if not pending:
                 t0 = time.perf_counter()
                 chunk = policy.act(list(history))
@@ -157,13 +220,18 @@ def run_episode(env: Env, policy: ChunkPolicy, labeler: Labeler, first: Observat
                 if not chunk:
                     raise RobotError("the policy returned an empty chunk")
                 pending.extend(chunk)
+                view = policy_view(policy)
             action = pending.popleft()
             if settings.gripper_threshold is not None:
                 action = Action(action.delta_xyz, 1.0 if action.gripper >= settings.gripper_threshold else 0.0,
                                 action.delta_yaw, action.source)
+            record = StepRecord(step, obs, action, view)
             if on_step is not None:
-                on_step(StepRecord(step, obs, action))
+                on_step(record)
             obs = env.step(action)
+            if after_step is not None:
+                record.target = getattr(env, "last_target", None)
+                after_step(record)
             result.steps = step + 1
             if success_at is None and env.success():
                 success_at = step + 1

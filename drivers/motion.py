@@ -128,6 +128,14 @@ class MotionStreamer:
     def target(self) -> np.ndarray:
         return self._target.copy()
 
+    def target_pose(self) -> np.ndarray:
+        """The goal as a TCP pose (4x4, base frame): its x, y, z and yaw, with the roll and pitch
+        the stream keeps. What a log shows as the executed target of a step."""
+        T = np.eye(4)
+        T[:3, :3] = yaw_rotation(float(self._target[3])) @ self._R0
+        T[:3, 3] = self._target[:3]
+        return T
+
     @property
     def position(self) -> np.ndarray:
         """Current (x, y, z, yaw) of the stream."""

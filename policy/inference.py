@@ -86,6 +86,12 @@ class Policy:
         self.rng = np.random.default_rng(self.seed)
         self.gen = torch.Generator().manual_seed(self.seed)
         self._clouds: dict[int, tuple[Observation, Cloud]] = {}
+        self.last_clouds: list[Cloud] = []
+        """The clouds of the last `clouds` call (oldest first): what the policy saw, for logs
+        and viewers, without building them again."""
+        self.last_horizon: np.ndarray | None = None
+        """The whole horizon of the last `predict` (H, action_dim), base frame; `act` returns
+        only its first n_action_steps, a viewer wants all of it."""
 
     def clouds(self, history: Sequence[Observation]) -> list[Cloud]:
         """SGP clouds of the last n_obs observations, the oldest repeated to pad a short history."""
@@ -108,6 +114,7 @@ class Policy:
             built[id(obs)] = hit
             out.append(hit[1])
         self._clouds = built  # holds the observations, so their ids stay theirs
+        self.last_clouds = out
         return out
 
     @torch.no_grad()
@@ -131,6 +138,7 @@ class Policy:
         if not np.all(np.isfinite(act)):
             raise PolicyError("the policy produced a non-finite action; refusing to act")
         act[:, 3] = np.clip(act[:, 3], 0.0, 1.0)
+        self.last_horizon = act
         return act
 
     def act(self, history: Sequence[Observation]) -> np.ndarray:

@@ -73,6 +73,8 @@ class SimEnv:
         self._camera: SimCamera | None = None
         self.substeps = round(1.0 / (config.control_hz * self.model.opt.timestep))
         self.steps = 0
+        self.last_target: np.ndarray | None = None
+        """The TCP target (4x4, base frame) the last `step` executed; None when it moved nothing."""
         self.seed: int | None = None
         home = self.kinematics.fk(HOME_Q)
         self.home_yaw = closing_axis_yaw(home)
@@ -136,8 +138,10 @@ class SimEnv:
             raise ValueError(f"action is not finite: {action}")
         dyaw = float(np.clip(action.delta_yaw, -self.config.max_delta_yaw, self.config.max_delta_yaw))
         gripper = float(np.clip(action.gripper, 0.0, 1.0))
+        self.last_target = None
         stream_chunk(self.robot, self.streamer, [Action(dxyz, gripper, dyaw, action.source)],
                      step_duration=1.0 / self.config.control_hz)
+        self.last_target = self.streamer.target_pose()
         self.steps += 1
         return self.observe()
 

@@ -265,3 +265,65 @@ def test_a_task_failure_is_not_an_error():
     from sgdapp.app.evaluation import errors_exit
 
     assert report.errors == 0 and report.successes == 0 and errors_exit(report) == 0
+
+
+class ViewingPolicy(ZeroPolicy):
+    """ZeroPolicy with the optional `last_view` hook: a cloud and a horizon per call."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def act(self, history):
+        self.calls += 1
+        self.tcp = history[-1].tcp
+        return super().act(history)
+
+    def last_view(self):
+        from sgdapp.app.rollout import PolicyView
+
+        T = np.eye(4)
+        T[:3, 3] = self.tcp[:3, 3]
+        return PolicyView(points=np.full((8, 3), 0.01 * self.calls, np.float32), categories=np.arange(8) % 2,
+                          T_base_reference=T, horizon=np.zeros((4, 4)))
+
+
+@pytest.mark.parametrize("view_on", [True, False])
+def test_eval_record_keeps_one_cloud_and_chunk_per_call_and_a_target_per_step(tmp_path, view_on):
+    """`sgdapp eval --record`'s logger: what the policy saw at each call and the executed
+    targets land on the right frames; `--no-log-policy-view` leaves them all out."""
+    from sgdapp.app.eval_logging import EpisodeLogger, PolicyViewLog
+    from sgdapp.recorder.reader import EpisodeReader
+
+    logger = EpisodeLogger(tmp_path / "log", task="pick-place", checkpoint="fake",
+                           policy_view=PolicyViewLog.from_flag(view_on))
+    policy = ViewingPolicy()
+    settings = EvalSettings(task="pick-place", episodes=1, width=64, height=48, loop=EpisodeSettings(max_steps=7))
+    report = evaluate_standin(policy, settings, **logger.hooks())
+    assert report.per_episode[0]["steps"] == 7 and policy.calls == 3  # chunks of 3: steps 0, 3, 6
+    (entry,) = logger.entries
+    with EpisodeReader(entry.path) as ep:
+        assert len(ep) == 7 and ep.has_policy_view == view_on
+        if not view_on:
+            return
+        steps = ep.policy_steps()
+        assert [s.index for s in steps] == [0, 3, 6]
+        assert [s.points[0, 0] for s in steps] == pytest.approx([0.01, 0.02, 0.03])
+        arrs = ep.load_arrays(labels=False)
+        for s in steps:
+            np.testing.assert_allclose(s.T_base_reference[:3, 3], arrs.tcp[s.index, :3, 3], atol=1e-9)
+            np.testing.assert_allclose(s.chunk[:, :3, 3], np.repeat(arrs.tcp[None, s.index, :3, 3], 4, 0), atol=1e-9)
+        idx, targets = ep.targets()
+        assert idx.tolist() == list(range(7))
+        # a zero action holds the arm: each target is where the TCP was told to stay
+        np.testing.assert_allclose(targets[:, :3, 3], arrs.tcp[:, :3, 3], atol=5e-3)
+
+
+def test_a_policy_without_the_view_hook_still_logs_its_steps(tmp_path):
+    from sgdapp.app.eval_logging import EpisodeLogger
+    from sgdapp.recorder.reader import EpisodeReader
+
+    logger = EpisodeLogger(tmp_path / "log", task="pick-place", checkpoint="fake")
+    settings = EvalSettings(task="pick-place", episodes=1, width=64, height=48, loop=EpisodeSettings(max_steps=4))
+    evaluate_standin(ZeroPolicy(), settings, **logger.hooks())
+    with EpisodeReader(logger.entries[0].path) as ep:
+        assert len(ep) == 4 and ep.policy_steps() == [] and len(ep.targets()[0]) == 4

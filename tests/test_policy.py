@@ -334,6 +334,45 @@ def test_each_observation_cloud_is_built_once_as_in_training(trained, monkeypatc
     assert len(built) == 6  # a new episode builds afresh
 
 
+def test_the_last_call_shows_its_clouds_and_whole_horizon_without_rebuilding(trained, monkeypatch):
+    """What a log keeps of a policy call: the clouds `act` used (the same objects) and all H
+    predicted steps, of which `act` returns the first n_action_steps; through the rollout's adapter
+    the newest cloud with its reference frame."""
+    import sgdapp.policy.inference as inference
+    from sgdapp.app.rollout import PolicyAdapter
+    from sgdapp.drivers.interfaces import Observation
+
+    out, eps = trained
+    p = Policy.from_checkpoint(out, device="cpu")
+    assert p.last_clouds == [] and p.last_horizon is None
+    o0, o1 = obs(eps[0], 0), obs(eps[0], 1)
+    chunk = p.act([o0, o1])
+    assert p.last_horizon.shape == (p.cfg.horizon, p.cfg.action_dim)
+    np.testing.assert_array_equal(chunk, p.last_horizon[: p.cfg.n_action_steps])
+    built = []
+    real = inference.observation_cloud
+    monkeypatch.setattr(inference, "observation_cloud", lambda *a: built.append(a) or real(*a))
+    clouds = p.last_clouds
+    assert p.clouds([o0, o1])[1] is clouds[1] and not built  # the cache, not a rebuild
+    p.reset()
+    assert p.last_clouds == [] and p.last_horizon is None
+
+    adapter = PolicyAdapter(p)
+    assert adapter.last_view() is None
+    ep = eps[0]
+    history = [Observation(t=0.1 * t, rgb=np.zeros((1, 1, 3), np.uint8), depth=ep["depth"][t], K=ep["K"],
+                           T_base_camera=ep["T_base_camera"][t], q=np.zeros(6), tcp=np.eye(4), gripper=0.0,
+                           h=ep["h"][t], labels=ep["labels"][t]) for t in (0, 1)]
+    actions = adapter.act(history)
+    view = adapter.last_view()
+    newest = p.last_clouds[-1]
+    assert view.points is newest.points and view.categories is newest.labels  # handed on, not copied
+    np.testing.assert_allclose(view.T_base_reference[:3, 3], newest.origin)
+    np.testing.assert_allclose(view.T_base_reference[:3, 3], ep["h"][1][:3], atol=1e-6)  # gripper-centred
+    assert len(view.horizon) == p.cfg.horizon and len(actions) == p.cfg.n_action_steps
+    np.testing.assert_allclose(view.horizon[0, :3], actions[0].delta_xyz)
+
+
 def test_act_rejects_bad_observations(trained):
     out, eps = trained
     p = Policy.from_checkpoint(out, device="cpu")

@@ -63,6 +63,17 @@ def episode(tmp_path_factory) -> Path:
 CALLS = len(range(0, STEPS, EVERY))
 
 
+def decoded_policy_channels(path: Path) -> dict[str, list]:
+    """(sequence, decoded protobuf) per /policy/* topic, read by mcap with the Foxglove schemas
+    the file itself carries (not our reader)."""
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, channel, message, proto in reader.iter_decoded_messages(topics=[s.topic for s in ch.POLICY]):
+            out.setdefault(channel.topic, []).append((message.sequence, proto))
+    return out
+
+
 def test_chunk_poses_accumulate_the_horizon():
     v = fake_view(0)
     tcp = fake_obs(0).tcp
@@ -75,13 +86,10 @@ def test_chunk_poses_accumulate_the_horizon():
 
 
 def test_mcap_with_foxglove_schemas_decodes_every_policy_channel(episode):
-    decoded: dict[str, list] = {}
     with open(episode, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        schemas = {c.topic: reader.get_summary().schemas[c.schema_id].name
-                   for c in reader.get_summary().channels.values()}
-        for _s, channel, message, proto in reader.iter_decoded_messages(topics=[s.topic for s in ch.POLICY]):
-            decoded.setdefault(channel.topic, []).append((message.sequence, proto))
+        summary = make_reader(f).get_summary()
+        schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    decoded = decoded_policy_channels(episode)
     assert {s.topic: s.schema for s in ch.POLICY}.items() <= schemas.items()
     assert {k: len(v) for k, v in decoded.items()} == {"/policy/cloud": CALLS, "/policy/tf": CALLS,
                                                       "/policy/chunk": CALLS, "/policy/target": STEPS}

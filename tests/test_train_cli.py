@@ -373,3 +373,45 @@ def test_the_checkpoint_knows_its_task_and_other_tasks_are_refused(dataset, tmp_
         check_task(ckpt, "push")
     (ckpt / "provenance.json").unlink()
     check_task(ckpt, "pick-place")
+
+
+def test_eval_record_and_deploy_logs_keep_what_the_policy_saw(dataset, tmp_path, capsys):
+    """The real policy through `sgdapp eval --record` and `sgdapp deploy`: one cloud (in the
+    reference frame, its points and categories), one frame and one chunk (the whole horizon) per
+    policy call, one target per step, as mcap with the Foxglove schemas reads them;
+    `--no-log-policy-view` leaves them out."""
+    from sgdapp.policy.inference import Policy
+    from sgdapp.recorder import channels as ch
+    from sgdapp.recorder.dataset import Dataset
+    from test_policy_view import decoded_policy_channels
+
+    ckpt = tmp_path / "ckpt"
+    assert main(["train", str(dataset), "--out", str(ckpt), "--steps", "2", "--batch", "8", "--points", "64",
+                 "--device", "cpu", "--threads", "1"]) == 0
+    cfg = Policy.from_checkpoint(ckpt, device="cpu").cfg
+    steps = 5
+    calls = len(range(0, steps, cfg.n_action_steps))
+    runs = {
+        "eval": ["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", str(steps),
+                 "--record", str(tmp_path / "eval")],
+        "deploy": ["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", str(steps),
+                   "--width", "64", "--height", "48", "--log", str(tmp_path / "deploy")],
+        "off": ["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", str(steps),
+                "--width", "64", "--height", "48", "--log", str(tmp_path / "off"), "--no-log-policy-view"],
+    }
+    for name, argv in runs.items():
+        assert main(argv) == 0, capsys.readouterr().err
+        (entry,) = Dataset.open(tmp_path / name).entries
+        assert entry.frames == steps
+        got = decoded_policy_channels(entry.path)
+        if name == "off":
+            assert got == {}
+            continue
+        assert {k: len(v) for k, v in got.items()} == {"/policy/cloud": calls, "/policy/tf": calls,
+                                                      "/policy/chunk": calls, "/policy/target": steps}, name
+        for (seq, cloud), (_, chunk) in zip(got["/policy/cloud"], got["/policy/chunk"], strict=True):
+            assert seq % cfg.n_action_steps == 0 and cloud.frame_id == ch.REFERENCE_FRAME
+            raw = np.frombuffer(cloud.data, np.uint8).reshape(-1, cloud.point_stride)
+            assert len(raw) == cfg.sgp.n_points and raw[:, 12].max() < cfg.sgp.n_categories
+            assert len(chunk.poses) == cfg.horizon
+        assert [seq for seq, _ in got["/policy/target"]] == list(range(steps))

@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--any-task", action="store_true", help=ANY_TASK_HELP)
     p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="10 Hz steps per episode (default: the task's time limit)")
     p.add_argument("--region-scale", type=region_scale, default=1.0, help="object start region area scale k")
     p.add_argument("--camera-offset", type=camera_offset, default=(0.0,) * 6, metavar="tx,ty,tz,rx,ry,rz",
                    help="metres and degrees; rotations turn about the camera's look-at point")
@@ -29,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", choices=["oracle", "click"], default="oracle",
                    help="labels from the renderer (oracle) or the click segmenter + tracker")
     p.add_argument("--record", type=Path, default=None, help="also log every rollout as an MCAP episode here")
+    p.add_argument("--log-policy-view", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --record: keep what the policy saw and chose, its SGP cloud and predicted chunk at "
+                        "each call and the TCP target of each step (default on; see docs/evaluation.md for the cost)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="change how the trained network is used: n_action_steps=N (actions executed per "
                         "chunk) or diffusion.inference_steps=N (DDIM steps)")
@@ -44,7 +49,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     ensure_gl_backend()
     try:
         from sgdapp.app.evaluation import EvalSettings, errors_exit, evaluate, save_report, standin_env
-        from sgdapp.app.rollout import load_policy
+        from sgdapp.app.rollout import EpisodeSettings, load_policy
         from sgdapp.sim.tasks import TASKS
     except (ImportError, RuntimeError) as exc:
         raise CliError(f"{GL_HELP} ({exc})") from None
@@ -55,6 +60,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError(f"unknown task {args.task!r}; known tasks: {', '.join(TASKS)}")
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise CliError("--max-steps must be at least 1")
     if args.uncalibrated and not any(args.camera_offset):
         raise CliError("--uncalibrated needs a --camera-offset: without one the calibration is right")
     checkpoint_folder(args.ckpt)
@@ -65,12 +72,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError(f"cannot load checkpoint {args.ckpt}: {exc}") from None
     settings = EvalSettings(task=args.task, episodes=args.episodes, seed=args.seed, region_scale=args.region_scale,
                             camera_offset=args.camera_offset, masks=args.masks,
-                            calibrated=not args.uncalibrated)
+                            calibrated=not args.uncalibrated, loop=EpisodeSettings(max_steps=args.max_steps))
     hooks = {}
     if args.record is not None:
-        from sgdapp.app.eval_logging import EpisodeLogger
+        from sgdapp.app.eval_logging import EpisodeLogger, PolicyViewLog
 
-        logger = EpisodeLogger(args.record, task=args.task, checkpoint=str(args.ckpt))
+        logger = EpisodeLogger(args.record, task=args.task, checkpoint=str(args.ckpt),
+                               policy_view=PolicyViewLog.from_flag(args.log_policy_view))
         hooks = logger.hooks()
 
     def progress(rep) -> None:
