@@ -58,7 +58,8 @@ class DeployOptions:
     seed: int = 0
     log_dir: Path | None = None
     extra_steps: int = 0
-    log_policy_view: bool = True  # the log also keeps the policy's clouds, chunks and targets
+    log_policy_view: bool = True  # the log also keeps the policy's chunks and targets...
+    log_policy_cloud: bool = True  # ...and its clouds (see app.eval_logging.PolicyViewLog)
 
 
 class DeploySession:
@@ -233,7 +234,7 @@ class DeploySession:
         opts = self.options
         started = time.monotonic()
         self._publish(mode="running", step=0, message="running: space stops the arm")
-        view_log = PolicyViewLog.from_flag(opts.log_policy_view)
+        view_log = PolicyViewLog.from_flags(opts.log_policy_view, opts.log_policy_cloud)
 
         def on_step(rec: StepRecord) -> None:
             if writer is not None:

@@ -17,8 +17,9 @@ from sgdapp.recorder.writer import EpisodeInfo, EpisodeWriter, PolicyRecord
 
 @dataclass(frozen=True)
 class PolicyViewLog:
-    """Which of the policy's channels a rollout log gets (each is its own switch, all on by
-    default: together they add about a tenth of an episode's bytes, see docs/evaluation.md)."""
+    """Which of the policy's channels a rollout log gets, all on by default. Measured on a 20 s
+    stand-in rollout (docs/evaluation.md): the clouds add about 30% to the file, the chunks and
+    targets about 2%, each well under a millisecond per step; so the cloud has its own switch."""
 
     cloud: bool = True  # /policy/cloud: the SGP cloud of each policy call
     chunk: bool = True  # /policy/chunk: the predicted horizon as TCP poses
@@ -29,8 +30,9 @@ class PolicyViewLog:
         return cls(cloud=False, chunk=False, targets=False)
 
     @classmethod
-    def from_flag(cls, on: bool) -> PolicyViewLog:
-        return cls() if on else cls.off()
+    def from_flags(cls, on: bool, cloud: bool = True) -> PolicyViewLog:
+        """The command line's --[no-]log-policy-view and --[no-]log-policy-cloud."""
+        return cls(cloud=cloud) if on else cls.off()
 
 
 def log_step(writer: EpisodeWriter, rec: StepRecord, view_log: PolicyViewLog) -> None:

@@ -2,6 +2,7 @@
 
     python benchmarks/recorder.py                 # 640x480 @ 30 Hz for 60 s, then decode rates
     python benchmarks/recorder.py --seconds 10    # quicker
+    python benchmarks/recorder.py --policy-view   # only: what the policy-view channels add to a rollout log
 
 The stand-in renders 640x480 at about 40 ms a frame on a 2-core CPU, slower than 30 Hz, so the
 source is a pool of frames the stand-in rendered beforehand while its scripted expert worked,
@@ -118,6 +119,78 @@ def record_realtime(path: Path, camera, pool, fps: float, seconds: float, config
             "mb_per_min": rep.bytes / 1e6 * 60.0 / seconds}
 
 
+def policy_view_cost(tmp: Path, task: str, width: int, height: int, steps: int, n_points: int,
+                     fps: float = 10.0) -> list[dict]:
+    """A rollout log written as `sgdapp eval --record` writes it, without and with the policy's
+    channels (SGP clouds of `n_points` from the stand-in's own frames, a 4-step horizon every 3
+    steps, a target per step), paced at `fps`: bytes, control-loop ms per step, writer CPU."""
+    from sgdapp.app.eval_logging import PolicyViewLog, log_step, log_target
+    from sgdapp.app.rollout import PolicyView, StepRecord
+    from sgdapp.policy.presets import make_config
+    from sgdapp.policy.sgp import observation_cloud
+    from sgdapp.sim.env import SimConfig, SimEnv
+    from sgdapp.sim.experts import make_expert
+    from sgdapp.sim.tasks import TASKS
+
+    env = SimEnv(task, SimConfig(width=width, height=height))
+    cfg = make_config("sgd")
+    cfg.sgp.n_points, cfg.sgp.n_objects = n_points, len(TASKS[task].labelled_bodies)
+    rng = np.random.default_rng(0)
+    obs = env.reset(0)
+    expert = make_expert(env)
+    records = []
+    for k in range(steps):  # the expert stands in for the policy; the clouds are real SGP clouds
+        a = expert.act(obs)
+        view = None
+        if k % 3 == 0:
+            c = observation_cloud(obs.depth, obs.labels, obs.K, obs.T_base_camera, obs.h, cfg.sgp, rng)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = c.rotation, c.origin
+            horizon = np.tile([*a.delta_xyz, a.gripper], (4, 1))
+            view = PolicyView(c.points, c.labels, T, horizon)
+        rec = StepRecord(k, replace(obs, t=k / fps), replace(a, source="policy"), view)
+        obs = env.step(a)
+        rec.target = env.last_target
+        records.append(rec)
+    camera = env.camera_info
+    env.close()
+    rows = []
+    configs = {"without the policy view": PolicyViewLog.off(), "chunks and targets only": PolicyViewLog(cloud=False),
+               "with it all": PolicyViewLog()}
+    for name, view_log in configs.items():
+        path = tmp / f"policy_view_{len(rows)}.mcap"
+        path.unlink(missing_ok=True)
+        w = EpisodeWriter(path, EpisodeInfo(task=task, robot="sim", camera=camera, teleop="policy"), WriterConfig())
+        call_s, step_s = [], []
+        start = time.perf_counter()
+        for k, rec in enumerate(records):
+            due = start + k / fps
+            if due > time.perf_counter():
+                time.sleep(due - time.perf_counter())
+            c0 = time.perf_counter()
+            log_step(w, rec, view_log)
+            log_target(w, rec, view_log)
+            (call_s if rec.view is not None else step_s).append(time.perf_counter() - c0)
+        rep = w.close(success=True)
+        every = call_s + step_s
+        rows.append({"name": name, "frames": rep.frames, "dropped": rep.dropped + rep.policy_dropped,
+                     "bytes": rep.bytes, "loop_ms_per_step": 1e3 * statistics.mean(every),
+                     "loop_ms_call_step": 1e3 * statistics.median(call_s),
+                     "writer_cpu_ms_per_step": 1e3 * rep.writer_cpu_s / max(rep.frames, 1)})
+    return rows
+
+
+def print_policy_view_cost(rows: list[dict], n_points: int, width: int, height: int) -> None:
+    off = rows[0]
+    print(f"\n| rollout log, {off['frames']} steps at {width}x{height}, {n_points}-point clouds every 3 steps | "
+          "bytes (added) | control loop ms/step, mean (median on policy steps) | writer CPU ms/step | dropped |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        added = "" if r is off else f" ({r['bytes'] - off['bytes']:+,}, {100 * (r['bytes'] / off['bytes'] - 1):+.1f}%)"
+        print(f"| {r['name']} | {r['bytes']:,}{added} | {r['loop_ms_per_step']:.3f} ({r['loop_ms_call_step']:.3f}) "
+              f"| {r['writer_cpu_ms_per_step']:.2f} | {r['dropped']} |")
+
+
 def decode_rate(path: Path, rgb: bool, repeats: int = 3) -> tuple[float, int]:
     rates = []
     for _ in range(repeats):
@@ -143,9 +216,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--servo-hz", type=float, default=500.0,
                     help="also tick a loop at this rate in-process and report its lateness (0: off)")
     ap.add_argument("--out", type=Path, default=None, help="keep the recorded files here")
+    ap.add_argument("--policy-view", action="store_true",
+                    help="only measure what the policy-view channels add to a rollout log (eval/deploy)")
+    ap.add_argument("--policy-steps", type=int, default=200, help="steps of that rollout (the task's 20 s)")
+    ap.add_argument("--policy-points", type=int, default=1024, help="points per cloud (the sgd preset's)")
     args = ap.parse_args(argv)
     tmp = Path(args.out or tempfile.mkdtemp(prefix="sgdapp-bench-"))
     tmp.mkdir(parents=True, exist_ok=True)
+    if args.policy_view:  # the rollout's own resolution: eval's default 320x240
+        rows = policy_view_cost(tmp, args.task, 320, 240, args.policy_steps, args.policy_points)
+        print_policy_view_cost(rows, args.policy_points, 320, 240)
+        la = os.getloadavg()
+        print(f"\nmachine: {os.cpu_count()} CPUs, load average {la[0]:.1f} (1 min) at the end")
+        return 0 if not any(r["dropped"] for r in rows) else 1
 
     t0 = time.perf_counter()
     camera, pool = sim_pool(args.task, args.width, args.height, args.pool)

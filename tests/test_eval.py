@@ -295,7 +295,7 @@ def test_eval_record_keeps_one_cloud_and_chunk_per_call_and_a_target_per_step(tm
     from sgdapp.recorder.reader import EpisodeReader
 
     logger = EpisodeLogger(tmp_path / "log", task="pick-place", checkpoint="fake",
-                           policy_view=PolicyViewLog.from_flag(view_on))
+                           policy_view=PolicyViewLog.from_flags(view_on))
     policy = ViewingPolicy()
     settings = EvalSettings(task="pick-place", episodes=1, width=64, height=48, loop=EpisodeSettings(max_steps=7))
     report = evaluate_standin(policy, settings, **logger.hooks())

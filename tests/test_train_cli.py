@@ -379,7 +379,7 @@ def test_eval_record_and_deploy_logs_keep_what_the_policy_saw(dataset, tmp_path,
     """The real policy through `sgdapp eval --record` and `sgdapp deploy`: one cloud (in the
     reference frame, its points and categories), one frame and one chunk (the whole horizon) per
     policy call, one target per step, as mcap with the Foxglove schemas reads them;
-    `--no-log-policy-view` leaves them out."""
+    `--no-log-policy-view` leaves them out, `--no-log-policy-cloud` the clouds."""
     from sgdapp.policy.inference import Policy
     from sgdapp.recorder import channels as ch
     from sgdapp.recorder.dataset import Dataset
@@ -398,6 +398,8 @@ def test_eval_record_and_deploy_logs_keep_what_the_policy_saw(dataset, tmp_path,
                    "--width", "64", "--height", "48", "--log", str(tmp_path / "deploy")],
         "off": ["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", str(steps),
                 "--width", "64", "--height", "48", "--log", str(tmp_path / "off"), "--no-log-policy-view"],
+        "nocloud": ["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", str(steps),
+                    "--record", str(tmp_path / "nocloud"), "--no-log-policy-cloud"],
     }
     for name, argv in runs.items():
         assert main(argv) == 0, capsys.readouterr().err
@@ -406,6 +408,10 @@ def test_eval_record_and_deploy_logs_keep_what_the_policy_saw(dataset, tmp_path,
         got = decoded_policy_channels(entry.path)
         if name == "off":
             assert got == {}
+            continue
+        if name == "nocloud":
+            assert {k: len(v) for k, v in got.items()} == {"/policy/tf": calls, "/policy/chunk": calls,
+                                                          "/policy/target": steps}
             continue
         assert {k: len(v) for k, v in got.items()} == {"/policy/cloud": calls, "/policy/tf": calls,
                                                       "/policy/chunk": calls, "/policy/target": steps}, name

@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-policy-view", action=argparse.BooleanOptionalAction, default=True,
                    help="keep what the policy saw and chose in the log: its SGP cloud and predicted chunk at "
                         "each call, the TCP target of each step (default on; see docs/evaluation.md for the cost)")
+    p.add_argument("--log-policy-cloud", action=argparse.BooleanOptionalAction, default=True,
+                   help="with the policy view: also its SGP clouds, the bulk of its cost (about 30%% of a rollout "
+                        "log at 320x240 and 1024 points; the chunks and targets alone about 2%%)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
@@ -88,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     log_dir = args.log or args.ckpt.resolve().parent / f"{args.ckpt.resolve().name}-deploy"
     opts = DeployOptions(task=args.task, checkpoint=str(args.ckpt), mask=args.mask, tracker=args.tracker,
                          max_steps=args.max_steps, dry_run=args.dry_run, seed=args.seed, log_dir=log_dir,
-                         log_policy_view=args.log_policy_view)
+                         log_policy_view=args.log_policy_view, log_policy_cloud=args.log_policy_cloud)
     if not args.headless and not (sys.stdin.isatty() and sys.stdout.isatty()):
         raise CliError("the deploy screen needs a terminal (stdin/stdout are not a TTY); pass --headless")
     rig = build_rig_or_exit(RigSpec.from_args(args, realtime=not args.headless))

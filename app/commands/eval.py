@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-policy-view", action=argparse.BooleanOptionalAction, default=True,
                    help="with --record: keep what the policy saw and chose, its SGP cloud and predicted chunk at "
                         "each call and the TCP target of each step (default on; see docs/evaluation.md for the cost)")
+    p.add_argument("--log-policy-cloud", action=argparse.BooleanOptionalAction, default=True,
+                   help="with the policy view: also its SGP clouds, the bulk of its cost (about 30%% of a rollout "
+                        "log at 320x240 and 1024 points; the chunks and targets alone about 2%%)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="change how the trained network is used: n_action_steps=N (actions executed per "
                         "chunk) or diffusion.inference_steps=N (DDIM steps)")
@@ -78,7 +81,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from sgdapp.app.eval_logging import EpisodeLogger, PolicyViewLog
 
         logger = EpisodeLogger(args.record, task=args.task, checkpoint=str(args.ckpt),
-                               policy_view=PolicyViewLog.from_flag(args.log_policy_view))
+                               policy_view=PolicyViewLog.from_flags(args.log_policy_view, args.log_policy_cloud))
         hooks = logger.hooks()
 
     def progress(rep) -> None:
