@@ -5,7 +5,7 @@
 One row per label: the label you give it, the task, the region scale, the camera offset, the
 evaluation seed, successes / episodes with the Wilson 95% interval, and the failure classes.
 The evaluation seed is read back from the report's scene seeds (app.seeds). Reports given the
-same label (one per training seed, scored on the same scenes) are pooled into one row, with
+same label and scored on the same scenes (one per training seed) are pooled into one row, with
 each training seed's own figure beside the pooled one, so a mean never hides a bad seed.
 """
 
@@ -48,15 +48,14 @@ def row(label: str, reports: list[dict]) -> str:
 
 
 def group(pairs: list[tuple[str, dict]]) -> list[tuple[str, list[dict]]]:
-    """Reports by label, in first-seen order; one label's reports must score the same scenes."""
-    groups: dict[str, list[dict]] = {}
+    """Reports by label and scenes, in first-seen order: one label's reports on the same scenes
+    (task, region, camera, evaluation seed, episode count) are pooled; on other scenes they
+    stay rows of their own."""
+    groups: dict[tuple, tuple[str, list[dict]]] = {}
     for label, rep in pairs:
-        same = groups.setdefault(label, [])
-        if same and ([same[0].get(k) for k in SCENE_KEYS] + [eval_seed(same[0]), same[0]["episodes"]]
-                     != [rep.get(k) for k in SCENE_KEYS] + [eval_seed(rep), rep["episodes"]]):
-            raise ValueError(f"the reports labelled {label!r} were not scored on the same scenes")
-        same.append(rep)
-    return list(groups.items())
+        scenes = (*(json.dumps(rep.get(k)) for k in SCENE_KEYS), eval_seed(rep), rep["episodes"])
+        groups.setdefault((label, *scenes), (label, []))[1].append(rep)
+    return list(groups.values())
 
 
 def table(pairs: list[tuple[str, dict]]) -> str:
@@ -77,10 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             pairs.append((label, json.loads(Path(path).read_text())))
         except (OSError, ValueError) as exc:
             p.error(f"cannot read {path}: {exc}")
-    try:
-        text = table(pairs)
-    except ValueError as exc:
-        p.error(str(exc))
+    text = table(pairs)
     sys.stdout.write(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -49,9 +49,12 @@ def test_reports_of_one_label_are_pooled_with_each_training_seed_shown(tmp_path)
                                    "dropped 7, never_closed 2 |")
 
 
-def test_pooling_reports_of_different_scenes_is_refused(tmp_path):
+def test_one_label_on_other_scenes_stays_a_row_of_its_own(tmp_path):
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     a.write_text(json.dumps(report()))
-    b.write_text(json.dumps(report(seeds=eval_seeds(12, 30))))
-    r = subprocess.run([sys.executable, str(SCRIPT), f"x={a}", f"x={b}"], capture_output=True, text=True)
-    assert r.returncode == 2 and "not scored on the same scenes" in r.stderr
+    b.write_text(json.dumps(report(region_scale=1.0, successes=30, success_rate=1.0)))
+    out = subprocess.run([sys.executable, str(SCRIPT), f"x={a}", f"x={b}"], capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert len(out) == 4
+    assert out[2].startswith("| x | pick-place | 6 | - | 11 | 24/30 = 80% |")
+    assert out[3].startswith("| x | pick-place | 1 | - | 11 | 30/30 = 100% |")

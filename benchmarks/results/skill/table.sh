@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Regenerates benchmarks/results/skill.md from the eval reports in this folder (run from the repo root).
+# Every row: pick-place unless named, 10 expert demos (demo seed 0), training seed 0 unless named,
+# 3000 x 64, lr 5e-4, 256 points, one thread, the small network.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")"
+exec ../../../.venv/bin/python ../../eval_table.py \
+  "straight-line experts: history own, diagnostic=base_s0_dev99.json" \
+  "straight-line experts: history own, n_action_steps 1, diagnostic=base_s0_a1_dev99.json" \
+  "straight-line experts: history current, diagnostic=hcur_s0_dev99.json" \
+  "straight-line experts: history own, n_action_steps 3=base_s0_a3_s7.json" \
+  "straight-line experts: history own, n_action_steps 1=base_s0_a1_s7.json" \
+  "straight-line experts: history own=base_s0_s11.json" \
+  "straight-line experts: history current=hcur_s0_s11.json" \
+  "straight-line experts: history own=base_s0_s11_k6.json" \
+  "straight-line experts: history current=hcur_s0_s11_k6.json" \
+  "current experts: sgd (DDIM head), diagnostic=sgd_s0_dev99.json" \
+  "current experts: sgd-flow (one-step head), diagnostic=flow_s0_dev99.json" \
+  "current experts: sgd (DDIM head), diagnostic=sgd_s0_dev99_k6.json" \
+  "current experts: sgd-flow (one-step head), diagnostic=flow_s0_dev99_k6.json" \
+  "current experts: sgd (DDIM head)=sgd_s0_s11.json" \
+  "current experts: sgd (DDIM head)=sgd_s0_s11_k6.json" \
+  "current experts: sgd (DDIM head)=sgd_s0_s0.json" \
+  "current experts: sgd-flow (one-step head)=flow_s0_s0.json" \
+  "current experts: sgd (DDIM head)=sgd_s0_s0_k6.json" \
+  "current experts: sgd-flow (one-step head)=flow_s0_s0_k6.json" \
+  "current experts: push, training seed 0, diagnostic=push_s0_dev99.json" \
+  "current experts: push, training seed 1 on training seed 0's scenes=push_s1_on_s0.json" \
+  --out ../skill.md
