@@ -4,6 +4,13 @@ Works on arrays only (`Frames` + `Samples` from sgdapp.policy.data). Determinist
 CPU for a seed: weights are initialised from `torch.manual_seed(seed)` and every random draw
 of the loop (epoch order, augmentation, noise, diffusion steps) comes from one CPU generator
 whose state is saved with the checkpoint, so a resumed run continues the same sequence.
+
+Under torchrun (`world` given) every rank trains the same model on its own slice of each
+global batch: the epoch order comes from a generator seeded `seed` that all ranks share, rank r
+takes the r-th `batch_size` of every `world.size * batch_size` indices, and its augmentation and
+noise come from its own generator seeded `seed + r`. Gradients (and the logged loss) are
+averaged over the ranks before the optimiser step, so weights, optimiser state and EMA stay
+identical everywhere. Rank 0 writes the checkpoint, with every rank's generator state in it.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from sgdapp.policy import checkpoint as ckpt
 from sgdapp.policy.augment import augment
 from sgdapp.policy.config import PolicyConfig
 from sgdapp.policy.data import Frames, Samples, fit_normalizer, in_current_frame
+from sgdapp.policy.distributed import World, average_, barrier, broadcast_, gather_bytes, rank_device
 from sgdapp.policy.errors import CheckpointError, PolicyError
 from sgdapp.policy.network.diffusion import PointCloudDiffusionNet
 from sgdapp.policy.normalizer import Normalizer
@@ -124,11 +132,13 @@ class Trainer:
         out_dir: str | Path,
         normalizer: Normalizer | None = None,
         provenance: dict[str, Any] | None = None,
+        world: World | None = None,
     ):
         self.cfg, self.train = cfg.validate(), train.validate()
         self.out_dir = Path(out_dir)
         self.provenance = provenance
-        self.device = resolve_device(train.device)
+        self.world = world
+        self.device = rank_device(resolve_device(train.device), world)
         if train.threads:
             torch.set_num_threads(train.threads)
         if len(samples.obs_index) == 0:
@@ -138,12 +148,17 @@ class Trainer:
         self.normalizer = normalizer or fit_normalizer(frames, samples, cfg.augment, history_frame=cfg.history_frame)
         torch.manual_seed(train.seed)
         self.model = PointCloudDiffusionNet(cfg).to(self.device)
+        if world is not None:
+            broadcast_([*self.model.parameters(), *self.model.buffers()])
         self.ema = EMA(self.model, train.ema_power, train.ema_max_decay)
         self.opt = torch.optim.AdamW(
             self.model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay,
             **_adamw_impl(self.device),
         )
-        self.gen = torch.Generator().manual_seed(train.seed)
+        self.gen = torch.Generator().manual_seed(train.seed + self.rank)
+        # One process: one stream for everything, as it always was. Several: the epoch order is
+        # shared (a generator seeded alike on every rank), augmentation and noise are per rank.
+        self.order_gen = self.gen if world is None else torch.Generator().manual_seed(train.seed)
         dev = self.device
         self.points = torch.from_numpy(frames.points).to(dev)
         self.labels = torch.from_numpy(frames.labels.astype("int64")).to(dev)
@@ -153,27 +168,45 @@ class Trainer:
         self.obs_index = torch.from_numpy(samples.obs_index).to(dev)
         self.action = torch.from_numpy(samples.action).to(dev)
         self.step = 0
-        self.order = torch.randperm(len(samples.obs_index), generator=self.gen)
+        self.order = torch.randperm(len(samples.obs_index), generator=self.order_gen)
         self.pos = 0
 
     @property
     def n_samples(self) -> int:
         return len(self.obs_index)
 
-    def steps_per_epoch(self) -> int:
-        return math.ceil(self.n_samples / self.train.batch_size)
+    @property
+    def rank(self) -> int:
+        return 0 if self.world is None else self.world.rank
 
-    def next_batch(self) -> torch.Tensor:
-        """Sample indices of the next batch: shuffled epochs, a new order each epoch."""
-        b = self.train.batch_size
+    @property
+    def world_size(self) -> int:
+        return 1 if self.world is None else self.world.size
+
+    @property
+    def global_batch(self) -> int:
+        """Samples per optimiser step over all ranks."""
+        return self.train.batch_size * self.world_size
+
+    def steps_per_epoch(self) -> int:
+        return math.ceil(self.n_samples / self.global_batch)
+
+    def next_global_batch(self) -> torch.Tensor:
+        """Sample indices of the next batch of all ranks: shuffled epochs, a new order each epoch."""
+        b = self.global_batch
         if self.pos + b > len(self.order):
             rest = self.order[self.pos :]
-            self.order = torch.randperm(self.n_samples, generator=self.gen)
+            self.order = torch.randperm(self.n_samples, generator=self.order_gen)
             self.pos = b - len(rest)
-            return torch.cat([rest, self.order[: self.pos]]).to(self.device)
+            return torch.cat([rest, self.order[: self.pos]])
         idx = self.order[self.pos : self.pos + b]
         self.pos += b
-        return idx.to(self.device)
+        return idx
+
+    def next_batch(self) -> torch.Tensor:
+        """This rank's share of the next global batch (all of it in a single process)."""
+        b = self.train.batch_size
+        return self.next_global_batch()[self.rank * b : (self.rank + 1) * b].to(self.device)
 
     def batch_tensors(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Gather, augment (metric space) and normalise one batch."""
@@ -192,10 +225,14 @@ class Trainer:
         loss = self.model.loss(pts, lab, h, act, self.gen)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
+        loss = loss.detach()
+        if self.world is not None:
+            loss = loss.clone()
+            average_([*(p.grad for p in self.model.parameters() if p.grad is not None), loss], self.world)
         self.opt.step()
         self.ema.update(self.model, self.step)
         self.step += 1
-        return float(loss.detach())
+        return float(loss)
 
     def run(
         self, callback: Callable[[Progress], None] | None = None, every: int = 10, stop_at: int | None = None
@@ -222,19 +259,32 @@ class Trainer:
         return losses
 
     def save(self) -> Path:
+        """Write the checkpoint (rank 0 only; every rank must call it, since it gathers the
+        ranks' generator states, and returns once the files are complete)."""
+        states = [] if self.world is None else gather_bytes(self.gen.get_state(), self.world)
+        if not self.is_main:
+            barrier()
+            return self.out_dir
         tensors, groups = ckpt.optimizer_to_tensors(self.opt)
-        tensors["rng.torch"] = self.gen.get_state()
+        trainer: dict[str, Any] = {"step": self.step, "pos": self.pos}
+        if self.world is None:
+            tensors["rng.torch"] = self.gen.get_state()
+        else:
+            tensors |= {f"rng.torch.rank{r}": s for r, s in enumerate(states)}
+            tensors["rng.order"] = self.order_gen.get_state()
+            trainer["world_size"] = self.world.size
         tensors["data.order"] = self.order
-        trainer = {
-            "step": self.step,
-            "pos": self.pos,
-            "param_groups": groups,
-            "train": dataclasses.asdict(self.train),
-        }
-        return ckpt.save_checkpoint(
+        trainer |= {"param_groups": groups, "train": dataclasses.asdict(self.train)}
+        path = ckpt.save_checkpoint(
             self.out_dir, self.cfg, self.model.state_dict(), self.ema.state_dict(), self.normalizer,
             trainer, tensors, provenance=self.provenance,
         )
+        barrier()
+        return path
+
+    @property
+    def is_main(self) -> bool:
+        return self.world is None or self.world.is_main
 
     def resume(self, directory: str | Path | None = None) -> None:
         """Continue from a checkpoint written by `save()` (same config, same data)."""
@@ -243,11 +293,21 @@ class Trainer:
         if saved.to_dict() != self.cfg.to_dict():
             raise CheckpointError(f"checkpoint {d} was trained with a different config; cannot resume")
         trainer, tensors = ckpt.load_trainer(d)
+        saved_world = int(trainer.get("world_size", 1))
+        if saved_world != self.world_size:
+            raise CheckpointError(
+                f"checkpoint {d} was trained by {saved_world} process(es), this run has {self.world_size}; "
+                "resume with the same number (torchrun --nproc-per-node) so every rank's batches continue"
+            )
         ckpt.load_model_state(self.model, ckpt.load_weights(d, ema=False), str(d))
         self.ema.load(ckpt.load_weights(d, ema=True))
         self.normalizer = ckpt.load_normalizer(d, self.cfg)
         ckpt.optimizer_from_tensors(self.opt, tensors, trainer["param_groups"])
-        self.gen.set_state(tensors["rng.torch"])
+        if self.world is None:
+            self.gen.set_state(tensors["rng.torch"])
+        else:
+            self.gen.set_state(tensors[f"rng.torch.rank{self.rank}"])
+            self.order_gen.set_state(tensors["rng.order"])
         self.order = tensors["data.order"].to(torch.int64)
         if len(self.order) != self.n_samples:
             raise CheckpointError(f"checkpoint {d} was trained on a different number of samples; cannot resume")

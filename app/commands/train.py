@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from sgdapp.app.cpu_load import busy_cores
 from sgdapp.app.errors import CliError
+
+if TYPE_CHECKING:
+    from sgdapp.policy.distributed import World
 
 DEFAULT_STEPS = 3000
 
@@ -93,9 +98,10 @@ def _fmt_time(s: float) -> str:
     return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
 
 
-def choose_threads(requested: int | None) -> int | None:
+def choose_threads(requested: int | None, processes: int = 1) -> int | None:
     """All cores when the machine is idle; otherwise the cores left free, at least one (torch's
-    threads wait on each other when one of them shares a core with another job)."""
+    threads wait on each other when one of them shares a core with another job). `processes`
+    training processes on this machine (torchrun) share those cores evenly."""
     if requested is not None:
         return requested
     cores = os.cpu_count() or 1
@@ -104,18 +110,49 @@ def choose_threads(requested: int | None) -> int | None:
     busy = busy_cores()
     free = cores - busy
     if free >= cores - 0.5:
-        return None
-    threads = max(1, int(free + 0.5))
+        return None if processes == 1 else max(1, cores // processes)
+    threads = max(1, int(free + 0.5) // processes)
     print(f"machine busy ({busy:.1f} of {cores} cores in use): training with {threads} thread(s) "
           "(--threads to override)")
     return threads
 
 
+def join_world(device: str) -> World | None:
+    """Under torchrun, join the job's process group (NCCL for CUDA, gloo on CPUs); None otherwise."""
+    from sgdapp.policy.distributed import start, world_from_env
+    from sgdapp.policy.errors import PolicyError
+    from sgdapp.policy.train import resolve_device
+
+    world = world_from_env()
+    if world is not None:
+        try:
+            start(world, resolve_device(device))
+        except PolicyError as exc:
+            raise CliError(str(exc)) from exc
+    return world
+
+
 def run(args: argparse.Namespace) -> int:
+    """Train in this process, or as one rank of a torchrun job: every rank trains, rank 0 alone
+    prints (the other ranks' stdout goes nowhere; their errors still reach stderr)."""
+    from sgdapp.policy.distributed import stop
+
+    world = join_world(args.device)
+    try:
+        if world is None or world.is_main:
+            return train(args, world)
+        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+            return train(args, world)
+    finally:
+        stop()
+
+
+def train(args: argparse.Namespace, world: World | None) -> int:
     from sgdapp.app.provenance import training_provenance
     from sgdapp.app.training import crop_text, prepare_frames, usable_entries
     from sgdapp.policy.config import ConfigError, apply_overrides
     from sgdapp.policy.data import make_samples
+    from sgdapp.policy.distributed import barrier
     from sgdapp.policy.errors import PolicyError
     from sgdapp.policy.network.diffusion import count_parameters
     from sgdapp.policy.presets import make_config
@@ -146,18 +183,23 @@ def run(args: argparse.Namespace) -> int:
         f"size {args.size}, crop {crop_text(cfg)}, pixel stride {cfg.sgp.pixel_stride}"
         + (f", labels {list(cfg.sgp.background_labels)} as background" if cfg.sgp.background_labels else "")
     )
+    if world is not None and not world.is_main:
+        barrier()  # rank 0 builds the point-cloud cache once; the others then read it
     frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
+    if world is not None and world.is_main:
+        barrier()
     samples = make_samples(frames, cfg)
+    processes = 1 if world is None else world.size
     steps = args.steps or DEFAULT_STEPS
     if args.epochs:
-        steps = args.epochs * -(-len(samples.obs_index) // args.batch)
+        steps = args.epochs * -(-len(samples.obs_index) // (args.batch * processes))
     train = TrainConfig(
         steps=steps,
         batch_size=args.batch,
         seed=args.seed,
         device=args.device,
         checkpoint_every=args.checkpoint_every,
-        threads=choose_threads(args.threads),
+        threads=choose_threads(args.threads, 1 if world is None else world.local_size),
     )
     if args.lr:
         train.lr = args.lr
@@ -166,19 +208,21 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from exc
     try:
-        trainer = Trainer(cfg, train, frames, samples, args.out, provenance=training_provenance(args.dataset, entries))
+        trainer = Trainer(cfg, train, frames, samples, args.out, provenance=training_provenance(args.dataset, entries),
+                          world=world)
         if args.resume:
             trainer.resume()
             print(f"resuming at step {trainer.step}")
     except PolicyError as exc:
         raise CliError(str(exc)) from exc
+    ranks = "" if world is None else f" x {world.size} processes (batch {args.batch} each)"
     print(
-        f"model: {count_parameters(trainer.model) / 1e6:.2f}M parameters on {trainer.device}; "
-        f"{len(samples.obs_index)} samples, {steps} steps of batch {args.batch} "
+        f"model: {count_parameters(trainer.model) / 1e6:.2f}M parameters on {trainer.device}{ranks}; "
+        f"{len(samples.obs_index)} samples, {steps} steps of batch {trainer.global_batch} "
         f"({steps / trainer.steps_per_epoch():.0f} epochs)"
     )
     tty = sys.stdout.isatty()
-    if tty and not args.headless:
+    if tty and not args.headless and world is None:
         from sgdapp.app.tui.train_screen import TrainerJob, run_train_tui
 
         return run_train_tui(TrainerJob(trainer, f"{args.preset} on {args.dataset}"))
@@ -198,10 +242,14 @@ def run(args: argparse.Namespace) -> int:
 
     every = 10 if tty else max(1, steps // 50)
     try:
-        trainer.run(callback=show, every=every)
+        trainer.run(callback=show if trainer.is_main else None, every=every)
     except PolicyError as exc:
         raise CliError(str(exc)) from exc
     except KeyboardInterrupt:
+        if world is not None:  # the other ranks are being stopped too: no collective save now
+            print(f"\ninterrupted at step {trainer.step}; the last periodic checkpoint in {args.out} "
+                  "can be resumed (--resume, same number of processes)")
+            return 130
         trainer.save()
         print(f"\ninterrupted at step {trainer.step}; saved to {args.out} (continue with --resume)")
         return 130
