@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/paper_tables.py [--experiments main,ablations,region,camera,uncalibrated,masks]
         [--tasks pick-place,push,sweep-into,shelf-place] [--seeds 0,1,2] [--episodes 50]
-        [--steps 3000] [--batch 64] [--workers 2] [--ray ADDRESS] [--report-only]
+        [--steps 3000] [--batch 64] [--demos 10] [--workers 2] [--ray ADDRESS] [--results DIR] [--report-only]
 
 1. main: success with 10 demos, presets `sgd` and `dp3`, and `dp3-crop`, every task (k = 1,
    nominal camera).
@@ -27,7 +27,10 @@ again, so the tables fill over several runs and survive interruptions; each trai
 keeps its own cells and table sections. Demos, checkpoints and evaluation runs are cached
 under `benchmarks/results/work/` (not committed); an evaluation shared by two experiments
 (main's and region's k = 1) runs once. Cells run in a local process pool, or
-on a Ray cluster with `--ray ADDRESS` (Ray must be installed there; nothing else changes).
+on a Ray cluster with `--ray ADDRESS` (the `ray` extra; docs/benchmarks.md): each cell is then
+one Ray task that runs the same function on whichever node Ray picks, and the driver writes
+the cell's JSON it gets back, so the cells land here even without a shared filesystem.
+`--results DIR` puts cells, caches and tables under DIR instead of `benchmarks/results/`.
 `--report-only` rebuilds `benchmarks/results/paper_tables.{json,md}` and the PNG plots from the
 cells already present.
 """
@@ -38,6 +41,7 @@ import argparse
 import json
 import os
 import platform
+import socket
 import subprocess
 import sys
 import time
@@ -50,7 +54,20 @@ ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
 CELLS = RESULTS / "cells"
 WORK = RESULTS / "work"
-SGDAPP = [sys.executable, "-m", "sgdapp.app.cli"]
+DEFAULT_DEMOS = 10
+
+
+def use_results(root: Path) -> None:
+    """Put cells, caches and tables under `root` (a test's folder, or a shared disk on a cluster)."""
+    global RESULTS, CELLS, WORK
+    RESULTS = Path(root)
+    CELLS, WORK = RESULTS / "cells", RESULTS / "work"
+
+
+def sgdapp_cmd() -> list[str]:
+    """`sgdapp` through the Python that runs the cell: on a Ray node that is the node's own
+    interpreter, not the path the driver had."""
+    return [sys.executable, "-m", "sgdapp.app.cli"]
 
 # The paper's viewpoint changes: translations of 8 cm, rotations of 12-15 degrees about the
 # camera's look-at point (see sim/camera.py).
@@ -122,14 +139,15 @@ def train_preset_and_flags(
 class Budget:
     steps: int
     batch: int
-    demos: int = 10
+    demos: int = DEFAULT_DEMOS
     train_args: tuple[str, ...] = ()  # extra `sgdapp train` flags, e.g. ("--lr", "5e-4")
 
     @property
     def tag(self) -> str:
         """Names the budget in paths: cells of different budgets never mix or shadow each other."""
         extra = "_".join(a.strip("-").replace(".", "p") for a in self.train_args)
-        return f"{self.steps}x{self.batch}{'_' + extra if extra else ''}"
+        demos = "" if self.demos == DEFAULT_DEMOS else f"_d{self.demos}"
+        return f"{self.steps}x{self.batch}{demos}{'_' + extra if extra else ''}"
 
 
 @dataclass(frozen=True)
@@ -219,12 +237,13 @@ def _locked(path: Path):
 
 
 def ensure_demos(task: str, budget: Budget) -> Path:
-    data = WORK / "data" / task
-    with _locked(WORK / "locks" / f"data_{task}.lock"):
+    name = task if budget.demos == DEFAULT_DEMOS else f"{task}_d{budget.demos}"
+    data = WORK / "data" / name
+    with _locked(WORK / "locks" / f"data_{name}.lock"):
         if not (data / "dataset.json").exists():
             _run(
                 [
-                    *SGDAPP,
+                    *sgdapp_cmd(),
                     "record",
                     "--robot",
                     "sim",
@@ -241,7 +260,7 @@ def ensure_demos(task: str, budget: Budget) -> Path:
                     "--until-success",
                     "--headless",
                 ],
-                WORK / "logs" / f"record_{task}.log",
+                WORK / "logs" / f"record_{name}.log",
             )
     return data
 
@@ -257,7 +276,7 @@ def ensure_checkpoint(task: str, preset: str, seed: int, budget: Budget) -> tupl
             t0 = time.perf_counter()
             _run(
                 [
-                    *SGDAPP,
+                    *sgdapp_cmd(),
                     "train",
                     str(data),
                     "--out",
@@ -302,7 +321,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
         if not out.exists():
             _run(
                 [
-                    *SGDAPP,
+                    *sgdapp_cmd(),
                     "eval",
                     "--ckpt",
                     str(ckpt),
@@ -336,6 +355,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
         "checkpoint": str(ckpt),
         **variant,
         "machine": machine(),
+        "host": socket.gethostname(),
         **{
             k: report[k]
             for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
@@ -518,20 +538,42 @@ def run_local(cells: list[Cell], budget: Budget, episodes: int, workers: int) ->
                 print(f"[fail] {c.key}: {exc}", flush=True)
 
 
-def run_ray(cells: list[Cell], budget: Budget, episodes: int, address: str) -> None:
-    import ray  # an existing cluster engine; installed where the user runs it
+def ray_cell(cell: Cell, budget: Budget, episodes: int, results: str) -> dict:
+    """One cell as a Ray task: the results folder travels as an argument, so the node's copy of
+    this module writes where the driver asked, however Ray shipped the function."""
+    use_results(Path(results))
+    return run_cell(cell, budget, episodes)
 
-    ray.init(address=address)
-    remote = ray.remote(num_cpus=1)(run_cell)
-    pending = {remote.remote(c, budget, episodes): c for c in cells}
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        c = pending.pop(done[0])
-        try:
-            r = ray.get(done[0])
-            print(f"[done] {c.key}: {100 * r['success_rate']:.0f}%", flush=True)
-        except Exception as exc:
-            print(f"[fail] {c.key}: {exc}", flush=True)
+
+def run_ray(cells: list[Cell], budget: Budget, episodes: int, address: str) -> None:
+    """The same cells as `run_local`, one Ray task (one CPU) each; the driver keeps every
+    returned cell, so a node's local disk need not be shared."""
+    try:
+        import ray
+        import ray.cloudpickle
+    except ImportError:
+        raise SystemExit("--ray needs Ray: pip install -e '.[ray]' (here and on every node)") from None
+
+    module = sys.modules[ray_cell.__module__]
+    if module.__name__ != "__main__":  # imported, not run: ship its code, as Ray ships a script's
+        ray.cloudpickle.register_pickle_by_value(module)
+    ray.init(address=address, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(ray_cell)
+        pending = {remote.remote(c, budget, episodes, str(RESULTS)): c for c in cells}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            c = pending.pop(done[0])
+            try:
+                r = ray.get(done[0])
+            except Exception as exc:  # one failed cell does not stop the others
+                print(f"[fail] {c.key}: {exc}", flush=True)
+                continue
+            if not c.path(budget).exists():
+                write_json_atomic(c.path(budget), r)
+            print(f"[done] {c.key}: {100 * r['success_rate']:.0f}% of {r['episodes']} on {r['host']}", flush=True)
+    finally:
+        ray.shutdown()
 
 
 def main() -> None:
@@ -542,13 +584,19 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--demos", type=int, default=DEFAULT_DEMOS, help="expert demos per task (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--train-args", default="", help="extra sgdapp train flags, e.g. '--lr 5e-4 --points 256'")
     ap.add_argument("--region-scales", default="1,2,4,6")
     ap.add_argument("--presets", default=None, help="only cells of these presets, e.g. 'no-aug,sgd'")
-    ap.add_argument("--ray", default=None, help="address of a Ray cluster to run the cells on")
+    ap.add_argument("--ray", default=None, metavar="ADDRESS",
+                    help="run the cells on this Ray cluster (host:port of its head, or 'auto')")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="folder for cells, caches and tables (default benchmarks/results)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
+    if args.results is not None:
+        use_results(args.results.resolve())
     if not args.report_only:
         cells = plan(
             args.experiments.split(","),
@@ -558,7 +606,7 @@ def main() -> None:
         )
         if args.presets:
             cells = [c for c in cells if c.preset in args.presets.split(",")]
-        budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
+        budget = Budget(steps=args.steps, batch=args.batch, demos=args.demos, train_args=tuple(args.train_args.split()))
         todo = [c for c in cells if not c.path(budget).exists()]
         print(
             f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run (budget {budget.tag})",

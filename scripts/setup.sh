@@ -42,7 +42,9 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   fi
 fi
 
-# 4. sgdapp, editable, with the test and lint tools and matplotlib (the benchmarks' plots, which the tests draw).
+# 4. sgdapp, editable, with the test and lint tools, matplotlib (the benchmarks' plots, which the tests draw)
+#    and Ray (paper_tables.py --ray, which a test runs on a local head: an 81 MB wheel and five small
+#    packages, about 12 s from the local index, nothing else upgraded).
 echo "[setup] installing sgdapp and its dependencies"
-"${PIP[@]}" install -e ".[dev,bench]"
+"${PIP[@]}" install -e ".[dev,bench,ray]"
 echo "$stamp_src" > .setup-stamp
