@@ -143,6 +143,12 @@ class Trainer:
             torch.set_num_threads(train.threads)
         if len(samples.obs_index) == 0:
             raise PolicyError("no training samples")
+        if world is not None and train.batch_size * world.size > len(samples.obs_index):
+            # an epoch shorter than one global batch would leave the last ranks empty slices
+            raise PolicyError(
+                f"{world.size} processes x batch {train.batch_size} is more than the {len(samples.obs_index)} "
+                "training samples: use a smaller --batch or fewer processes"
+            )
         if int(frames.labels.max(initial=0)) >= cfg.sgp.n_categories:
             raise PolicyError("frame labels exceed the config's categories: rebuild the point-cloud cache")
         self.normalizer = normalizer or fit_normalizer(frames, samples, cfg.augment, history_frame=cfg.history_frame)
@@ -182,6 +188,11 @@ class Trainer:
     @property
     def world_size(self) -> int:
         return 1 if self.world is None else self.world.size
+
+    @property
+    def is_main(self) -> bool:
+        """The process that writes checkpoints and reports progress."""
+        return self.world is None or self.world.is_main
 
     @property
     def global_batch(self) -> int:
@@ -281,10 +292,6 @@ class Trainer:
         )
         barrier()
         return path
-
-    @property
-    def is_main(self) -> bool:
-        return self.world is None or self.world.is_main
 
     def resume(self, directory: str | Path | None = None) -> None:
         """Continue from a checkpoint written by `save()` (same config, same data)."""

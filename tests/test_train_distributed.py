@@ -147,3 +147,36 @@ def test_each_local_process_gets_its_share_of_the_cores(monkeypatch, capsys):
     monkeypatch.setattr(train, "busy_cores", lambda: 4.2)  # 11.8 cores free
     assert train.choose_threads(None, 4) == 3 and train.choose_threads(None, 16) == 1
     assert train.choose_threads(2, 4) == 2
+
+
+def test_torchrun_runs_sgdapp_train_with_rank_0_alone_printing(tmp_path):
+    """The documented command, on two CPU processes: one set of progress lines, one checkpoint."""
+    import subprocess
+    import sys
+
+    from sgdapp.app.cli import main
+
+    data, ckpt = tmp_path / "push", tmp_path / "ckpt"
+    assert main(["record", "--robot", "sim", "--teleop", "expert", "--task", "push", "--episodes", "1",
+                 "--out", str(data), "--seed", "0", "--until-success", "--headless", "--width", "96",
+                 "--height", "72"]) == 0
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "sgdapp.app.cli", "train", str(data), "--out", str(ckpt), "--steps", "2", "--batch", "4",
+           "--points", "32", "--device", "cpu", "--headless"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert out.count("dataset: 1 episodes") == 1 and out.count("2/2 loss") == 1, out
+    assert "cpu x 2 processes (batch 4 each)" in out and "steps of batch 8" in out
+    assert json.loads((ckpt / "trainer.json").read_text())["world_size"] == 2
+
+
+def test_a_global_batch_larger_than_the_samples_is_refused(tmp_path):
+    from sgdapp.policy.errors import PolicyError
+
+    cfg = small_cfg(n_points=32)
+    frames = build_frames([reach_episode(0, steps=10)], cfg, seed=0)
+    samples = make_samples(frames, cfg)
+    train = TrainConfig(steps=1, batch_size=len(samples.obs_index), device="cpu")
+    with pytest.raises(PolicyError, match="2 processes x batch"):
+        Trainer(cfg, train, frames, samples, tmp_path, world=World(0, 2))
