@@ -179,7 +179,7 @@ def write_json_atomic(path: Path, obj: dict) -> None:
 
 
 def plan(
-    experiments: list[str], tasks: list[str], seeds: list[int], region_scales: list[float] = (1.0, 2.0, 4.0, 6.0)
+    experiments: list[str], tasks: list[str], seeds: list[int], region_scales: Sequence[float] = (1.0, 2.0, 4.0, 6.0)
 ) -> list[Cell]:
     cells: list[Cell] = []
     for exp in experiments:
@@ -383,7 +383,7 @@ def aggregate(results: list[dict]) -> dict:
     for r in results:
         c, tag = r["cell"], Budget(**{**r["budget"], "train_args": tuple(r["budget"]["train_args"])}).tag
         groups.setdefault((c["experiment"], tag, c["task"], c["preset"], c["setting"]), []).append(r)
-    table = {}
+    table: dict[str, list[dict]] = {}
     for (exp, tag, task, preset, setting), rs in sorted(groups.items()):
         rates = [r["success_rate"] for r in rs]
         table.setdefault(f"{exp}, {tag}", []).append(
@@ -417,7 +417,7 @@ def preset_label(row: dict, variants: Mapping[str, Variant] | None = None) -> st
     preset, flags = recorded.get("preset"), recorded.get("train_flags")
     if preset is None:
         preset, flags = train_preset_and_flags(name, row["task"], variants)
-    return f"{name}: {label} (preset {preset}{', ' if flags else ''}{' '.join(flags)})"
+    return f"{name}: {label} (preset {preset}{', ' if flags else ''}{' '.join(flags or ())})"
 
 
 def markdown(table: dict) -> str:

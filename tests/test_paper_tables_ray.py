@@ -1,10 +1,12 @@
 """benchmarks/paper_tables.py --ray: two real cells on a real Ray head started here, on loopback.
 
-The same two tiny cells (push, `sgd`, 2 demos, 2 training steps, 1 evaluation episode; the
-main experiment's k = 1 and the region experiment's k = 2, so one checkpoint and two
-evaluations) run once through the local process pool and once through `--ray`, each into its
-own results folder with its own caches; the cell files must agree except for timings, the
-host and where the checkpoint lies. Skipped where Ray is not installed (the `ray` extra).
+The same two tiny cells (push, `sgd`, 1 demo, 2 training steps, 1 evaluation episode: the
+main and the region experiments' k = 1, which share one checkpoint and one evaluation, as the
+script shares them, under its locks) run once through the local process pool and once through
+`--ray`, each into its own results folder with its own caches; the cell files must agree
+except for timings, the host and where the checkpoint lies. Skipped where Ray is not installed
+(the `ray` extra). The evaluation episode (200 steps of a barely trained policy) is most of the
+cost: about 40 s a run on a 2-core machine with other jobs, several minutes when it is swamped.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 import os
 import secrets
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -29,7 +32,7 @@ pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]'
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "paper_tables.py"
 CELLS = ["--experiments", "main,region", "--tasks", "push", "--presets", "sgd", "--seeds", "0",
-         "--region-scales", "2", "--demos", "2", "--steps", "2", "--batch", "4", "--episodes", "1",
+         "--region-scales", "1", "--demos", "1", "--steps", "2", "--batch", "4", "--episodes", "1",
          "--train-args", "--points 64 --threads 1"]
 VARYING = ("train_wall_s", "wall_s", "host")
 """What may differ between two runs of one cell: timings, and which machine ran it."""
@@ -72,12 +75,21 @@ def ray_head(env: dict[str, str]) -> Iterator[str]:
 
 
 def run_script(results: Path, *extra: str, env: dict[str, str] | None = None) -> str:
+    """The script as a user runs it, in a session of its own: if it overruns, its pool workers
+    and their `sgdapp` children go with it rather than living on as orphans."""
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **(env or {})}
-    proc = subprocess.run([sys.executable, str(SCRIPT), *CELLS, "--results", str(results), *extra],
-                          capture_output=True, text=True, env=env, timeout=500)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "[fail]" not in proc.stdout, proc.stdout
-    return proc.stdout
+    proc = subprocess.Popen([sys.executable, str(SCRIPT), *CELLS, "--results", str(results), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=800)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    assert proc.returncode == 0, out + err
+    assert "[fail]" not in out, out
+    return out
 
 
 def cells(results: Path) -> dict[str, dict]:
@@ -93,7 +105,7 @@ def cells(results: Path) -> dict[str, dict]:
     return out
 
 
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1800)
 def test_two_cells_through_ray_write_what_the_local_pool_writes(tmp_path):
     t0 = time.perf_counter()
     run_script(tmp_path / "local", "--workers", "2")
@@ -104,8 +116,8 @@ def test_two_cells_through_ray_write_what_the_local_pool_writes(tmp_path):
         out = run_script(tmp_path / "ray", "--ray", address, env=env)
         t_ray = time.perf_counter() - t0
     local, remote = cells(tmp_path / "local"), cells(tmp_path / "ray")
-    assert sorted(local) == ["cells/2x4_d2_points_64_threads_1/main/push_sgd_s0_k=1.json",
-                             "cells/2x4_d2_points_64_threads_1/region/push_sgd_s0_k=2.json"]
+    assert sorted(local) == ["cells/2x4_d1_points_64_threads_1/main/push_sgd_s0_k=1.json",
+                             "cells/2x4_d1_points_64_threads_1/region/push_sgd_s0_k=1.json"]
     assert remote == local
     assert out.count("[done]") == 2 and f" on {socket.gethostname()}" in out  # reported by the Ray path
     assert (tmp_path / "ray" / "work" / "ckpt").is_dir()  # the Ray tasks trained their own checkpoint
