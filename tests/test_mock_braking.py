@@ -197,11 +197,13 @@ def test_killed_clients_arm_at_rest_within_watchdog_plus_braking(stop_time: Modu
     if backend == "sim":
         pytest.importorskip("mujoco")
     probe, trials = stop_time.run(backend, 3, SPEED, "auto")
+    # A client starved at start-up may be killed before it cruises (0.19 rad/s at load 8, once 0 on
+    # the kinematic arm): braking from less only ends sooner. Trials that never moved test nothing.
+    moving = [t for t in trials if t.speed >= 0.5 * SPEED]
+    assert moving, trials
     for t in trials:
-        # A client starved on a loaded machine streams slower than it asks (0.19 rad/s at load 8):
-        # braking from a lower speed only ends sooner, so the bound for SPEED still holds.
-        assert 0.5 * SPEED <= t.speed <= SPEED + 0.02
-        assert t.bound == pytest.approx(0.1 + SPEED / 15.0, abs=0.002)
+        assert t.speed <= SPEED + 0.02
+        assert t.bound == pytest.approx(0.1 + t.speed / 15.0, abs=0.002)  # watchdog + v / a, from v at the kill
         for threshold in (1e-3, 1e-6):
             assert t.rest[threshold] <= t.bound + TOLERANCE, (probe, threshold, t)
         assert t.drift < 1e-9
