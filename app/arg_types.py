@@ -84,3 +84,15 @@ def checkpoint_folder(path: Path) -> Path:
     if not path.is_dir():
         raise CliError(f"checkpoint folder {path} does not exist")
     return path
+
+
+def add_policy_view_flags(p: argparse.ArgumentParser, when: str = "") -> None:
+    """`--log-policy-view` and `--log-policy-cloud`, the same on every command that logs rollouts;
+    `when` prefixes the first help (e.g. "with --record: ")."""
+    p.add_argument("--log-policy-view", action=argparse.BooleanOptionalAction, default=True,
+                   help=f"{when}keep what the policy saw and chose in the log: its SGP cloud and predicted "
+                        "chunk at each call, the TCP target of each step (default on; see docs/evaluation.md "
+                        "for the cost)")
+    p.add_argument("--log-policy-cloud", action=argparse.BooleanOptionalAction, default=True,
+                   help="with the policy view: also its SGP clouds, the bulk of its cost (about 30%% of a rollout "
+                        "log at 320x240 and 1024 points; the chunks and targets alone about 2%%)")

@@ -17,7 +17,6 @@ import argparse
 import contextlib
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -136,18 +135,10 @@ class Probe:
         self._close()
 
 
-def port_free(port: int) -> bool:
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def probe_kind(wanted: str) -> str:
     """ur_rtde needs port 30004 (it has no port argument); fall back to our client without it."""
+    from sgdapp.drivers.mock_ur.controller import port_free
+
     if wanted in ("auto", "ur_rtde"):
         try:
             import rtde_receive  # noqa: F401

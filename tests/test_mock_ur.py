@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 from sgdapp.drivers.mock_ur.backend import KinematicArm
-from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController, port_free
 from sgdapp.drivers.ur5e import rtde_protocol as rp
 from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig, RTDEConnectionError, RTDEError
 
@@ -186,21 +186,11 @@ print(json.dumps(out))
 """
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def test_ur_rtde_package_reads_our_mock() -> None:
     pytest.importorskip("rtde_receive")
     pytest.importorskip("dashboard_client")
     # ur-rtde's RTDEReceiveInterface has no port argument: it always dials 30004.
-    if not _port_free(30004):
+    if not port_free(30004):
         pytest.skip("port 30004 is busy; ur-rtde's RTDEReceiveInterface cannot use another port")
     try:  # the MuJoCo stand-in when it is installed, else the kinematic arm
         from sgdapp.sim.env import SimConfig, SimEnv
@@ -444,7 +434,7 @@ print(json.dumps(out))
 
 def test_ur_rtde_io_interface_sets_outputs_on_our_mock() -> None:
     pytest.importorskip("rtde_io")
-    if not _port_free(30004):
+    if not port_free(30004):
         pytest.skip("port 30004 is busy; ur-rtde's interfaces cannot use another port")
     m = MockURController(KinematicArm(), MockConfig(ports=MockPorts(30004, 0, 0, 0, 0, 0), powered=True))
     try:

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 from sgdapp.drivers.mock_ur.backend import KinematicArm
-from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController, port_free
 from sgdapp.drivers.mock_ur.ur_rtde_control import DONE, READY, Cmd, UrRtdeControl, recognise, trapezoid
 from sgdapp.drivers.ur5e import dh as ur5e_dh
 
@@ -56,20 +55,9 @@ print(json.dumps(out))
 """
 
 
-def _ports_free(ports: MockPorts) -> bool:
-    for port in (p for p in ports.__dict__.values() if p):
-        with socket.socket() as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-    return True
-
-
 def test_ur_rtde_control_interface_drives_the_mock() -> None:
     pytest.importorskip("rtde_control")
-    if not _ports_free(UR_PORTS):
+    if not all(port_free(port) for port in UR_PORTS.__dict__.values() if port):
         pytest.skip("ur-rtde's fixed ports (30001-30004, 29999) are busy")
     m = MockURController(KinematicArm(), MockConfig(ports=UR_PORTS, powered=True))
     try:

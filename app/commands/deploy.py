@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from sgdapp.app.arg_types import checkpoint_folder
+from sgdapp.app.arg_types import add_policy_view_flags, checkpoint_folder
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_tasks
 
@@ -41,12 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dry-run", action="store_true", help="observe and plan, move nothing")
     p.add_argument("--log", type=Path, default=None,
                    help="dataset folder for the MCAP logs (default: CKPT-deploy next to the checkpoint)")
-    p.add_argument("--log-policy-view", action=argparse.BooleanOptionalAction, default=True,
-                   help="keep what the policy saw and chose in the log: its SGP cloud and predicted chunk at "
-                        "each call, the TCP target of each step (default on; see docs/evaluation.md for the cost)")
-    p.add_argument("--log-policy-cloud", action=argparse.BooleanOptionalAction, default=True,
-                   help="with the policy view: also its SGP clouds, the bulk of its cost (about 30%% of a rollout "
-                        "log at 320x240 and 1024 points; the chunks and targets alone about 2%%)")
+    add_policy_view_flags(p)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)

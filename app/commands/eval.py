@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sgdapp.app.arg_types import camera_offset, checkpoint_folder, region_scale
+from sgdapp.app.arg_types import add_policy_view_flags, camera_offset, checkpoint_folder, region_scale
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
@@ -31,12 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", choices=["oracle", "click"], default="oracle",
                    help="labels from the renderer (oracle) or the click segmenter + tracker")
     p.add_argument("--record", type=Path, default=None, help="also log every rollout as an MCAP episode here")
-    p.add_argument("--log-policy-view", action=argparse.BooleanOptionalAction, default=True,
-                   help="with --record: keep what the policy saw and chose, its SGP cloud and predicted chunk at "
-                        "each call and the TCP target of each step (default on; see docs/evaluation.md for the cost)")
-    p.add_argument("--log-policy-cloud", action=argparse.BooleanOptionalAction, default=True,
-                   help="with the policy view: also its SGP clouds, the bulk of its cost (about 30%% of a rollout "
-                        "log at 320x240 and 1024 points; the chunks and targets alone about 2%%)")
+    add_policy_view_flags(p, "with --record: ")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="change how the trained network is used: n_action_steps=N (actions executed per "
                         "chunk) or diffusion.inference_steps=N (DDIM steps)")

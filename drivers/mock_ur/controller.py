@@ -50,6 +50,18 @@ RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
 IK = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether `port` can be bound on `host` now: clients with fixed ports (ur_rtde dials 30004,
+    29999 and 30003) can only be pointed at a mock when nothing else holds them."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class MockPorts:
     rtde: int = 30004
