@@ -42,6 +42,7 @@ from paper_tables import (  # a sibling: `python benchmarks/metaworld_tables.py`
     _locked,
     _run,
     machine,
+    policy_recipe,
     preset_label,
     train_preset_and_flags,
     write_json_atomic,
@@ -202,7 +203,8 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
         preset, flags = train_preset_and_flags(cell.preset, cell.task, VARIANTS)
         variant = {"variant": {"preset": preset, "train_flags": list(flags)}}
     result = {"cell": asdict(cell), "budget": asdict(budget), "train_wall_s": train_s, **stats,
-              "checkpoint": str(ckpt) if ckpt else report["checkpoint"], **variant, "machine": machine(),
+              "checkpoint": str(ckpt) if ckpt else report["checkpoint"], **variant, **policy_recipe(ckpt),
+              "machine": machine(),
               **{k: report[k] for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high",
                                         "seeds", "max_steps", "wall_s")}}
     write_json_atomic(path, result)

@@ -238,6 +238,13 @@ def _locked(path: Path):
     return f
 
 
+def policy_recipe(ckpt: Path | None) -> dict:
+    """The checkpoint's whole policy config, kept in the cell: defaults change between versions,
+    and a table row has to say which recipe produced it."""
+    config = None if ckpt is None else ckpt / "config.json"
+    return {"policy": json.loads(config.read_text())} if config is not None and config.exists() else {}
+
+
 def ensure_demos(task: str, budget: Budget) -> Path:
     name = task if budget.demos == DEFAULT_DEMOS else f"{task}_d{budget.demos}"
     data = WORK / "data" / name
@@ -356,6 +363,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
         "train_wall_s": train_s,
         "checkpoint": str(ckpt),
         **variant,
+        **policy_recipe(ckpt),
         "machine": machine(),
         "host": socket.gethostname(),
         **{
@@ -585,7 +593,7 @@ def main() -> None:
     ap.add_argument("--tasks", default=",".join(ALL_TASKS))
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--demos", type=int, default=DEFAULT_DEMOS, help="expert demos per task (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2)

@@ -31,7 +31,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "small": {
         "model": {"encoder_dims": (64, 128, 256), "down_dims": (128, 256), "kernel_size": 3},
         # 256 points: half the point encoder's cost of 512, and enough for a tabletop scene of
-        # two objects (pick-place, 3000 steps: 95% at k = 1, 85% at k = 4; see the README).
+        # two objects (pick-place: 100% at k = 1 over three training seeds; docs/results.md).
         "sgp": {"n_points": 256},
     },
     "paper": {

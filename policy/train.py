@@ -40,7 +40,9 @@ from sgdapp.policy.normalizer import Normalizer
 class TrainConfig:
     """Optimisation settings (not needed to rebuild the policy, so kept apart from PolicyConfig)."""
 
-    steps: int = 3000
+    steps: int = 6000
+    """6000 steps of 64: about 10 min on one core of this project's CPU; half of that left one
+    training seed in three far behind on the stand-in push (docs/results.md, "Training length")."""
     batch_size: int = 64
     lr: float = 5e-4
     """DP3 uses 1e-4 over ~36k steps; for a CPU budget of a few thousand steps 5e-4 reached a

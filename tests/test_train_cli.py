@@ -412,3 +412,15 @@ def test_eval_record_and_deploy_logs_keep_what_the_policy_saw(dataset, tmp_path,
             assert len(raw) == cfg.sgp.n_points and raw[:, 12].max() < cfg.sgp.n_categories
             assert len(chunk.poses) == cfg.horizon
         assert [seq for seq, _ in got["/policy/target"]] == list(range(steps))
+
+
+def test_every_entry_point_trains_the_same_default_length():
+    """`sgdapp train`, the trainer's config and the TUI's train screen share one default, so a
+    figure quoted for "the default recipe" is what each of them runs."""
+    import inspect
+
+    from sgdapp.app.commands.train import DEFAULT_STEPS
+    from sgdapp.app.tui.train_screen import dataset_trainer
+    from sgdapp.policy.train import TrainConfig
+
+    assert DEFAULT_STEPS == TrainConfig().steps == inspect.signature(dataset_trainer).parameters["steps"].default

@@ -15,7 +15,9 @@ from sgdapp.app.errors import CliError
 if TYPE_CHECKING:
     from sgdapp.policy.distributed import World
 
-DEFAULT_STEPS = 3000
+DEFAULT_STEPS = 6000
+"""`TrainConfig.steps` (kept here too so the parser does not import torch). 6000 rather than
+3000: on the stand-in push, training seeds 0/1/2, 94/98/90% against 52/100/92% (docs/results.md)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -68,7 +68,7 @@ class TrainerJob:
         return Path(self.trainer.out_dir)
 
 
-def dataset_trainer(dataset: Path, out: Path, preset: str = "sgd", size: str = "small", steps: int = 3000,
+def dataset_trainer(dataset: Path, out: Path, preset: str = "sgd", size: str = "small", steps: int = 6000,
                     batch: int = 64, seed: int = 0, device: str = "auto", log: Callable[[str], None] | None = None,
                     checkpoint_every: int = 500) -> Any:
     """A Trainer for a dataset folder, through the same glue as `sgdapp train` (app.training):
