@@ -27,4 +27,7 @@ exec ../../../.venv/bin/python ../../eval_table.py \
   "current experts: push, training seed 0, diagnostic=push_s0_dev99.json" \
   "current experts: push, training seed 1 on training seed 0's scenes=push_s1_on_s0.json" \
   "current experts: shelf-place at k 6=shelf_s0_s0_k6.json" \
+  "6000 training steps: push on fresh scenes (evaluation seed 30 + training seed)=push6k_s0_fresh30.json" \
+  "6000 training steps: push on fresh scenes (evaluation seed 30 + training seed)=push6k_s1_fresh31.json" \
+  "6000 training steps: push on fresh scenes (evaluation seed 30 + training seed)=push6k_s2_fresh32.json" \
   --out ../skill.md
