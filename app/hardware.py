@@ -12,7 +12,7 @@ import contextlib
 import os
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,9 @@ def add_rig_args(p: argparse.ArgumentParser) -> None:
                    help="hand-eye calibration JSON: the camera pose in the robot base frame (RealSense)")
     p.add_argument("--cell", type=Path, default=None,
                    help="cell JSON: home joints and the TCP workspace box (default: the stand-in's table)")
+    p.add_argument("--in-process-servo", action="store_true",
+                   help="with --robot ur5e: run the RTDE driver and its 500 Hz stream in a thread of this process "
+                        "instead of a servo process of its own (the default; see docs/ur5e.md)")
 
 
 class HardwareError(SgdappError, RuntimeError):
@@ -94,11 +97,15 @@ class RigSpec:
     region_scale: float = 1.0
     watchdog: float | None = None  # UR control program watchdog, s (None: the driver's 0.1 s)
     sync_timeout: float | None = None  # how long a stalled RTDE stream is tolerated (None: the driver's)
+    servo_process: bool = True  # UR5e: the driver and its stream in a process of their own
+    servo_config: Any = None  # a ServoProcessConfig for that process (its `robot` is replaced); None: defaults
 
     @staticmethod
     def from_args(args: argparse.Namespace, **overrides: Any) -> RigSpec:
         keys = ("robot", "camera", "host", "task", "width", "height", "serial", "calibration", "cell", "region_scale")
         kw = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+        if getattr(args, "in_process_servo", False):
+            kw["servo_process"] = False
         offset = getattr(args, "port_offset", 0) or 0
         if not 0 <= offset <= 65535 - 63352:
             raise CliError("--port-offset must keep every port below 65536")
@@ -167,6 +174,7 @@ def _sim_env(spec: RigSpec):
 def _ur5e(spec: RigSpec) -> Robot:
     try:
         from sgdapp.drivers.ur5e.robot import UR5eConfig, UR5eRobot
+        from sgdapp.drivers.ur5e.servo_process import ProcessRobot, ServoProcessConfig
     except ImportError as exc:
         raise HardwareError(f"the UR5e driver is not available in this build: {exc}") from exc
     from sgdapp.drivers.interfaces import RobotError
@@ -181,6 +189,9 @@ def _ur5e(spec: RigSpec) -> Robot:
     cfg = (UR5eConfig.for_ports(spec.ports, host=spec.host, **extra) if spec.ports is not None
            else UR5eConfig(host=spec.host, **extra))
     try:
+        if spec.servo_process:
+            base = spec.servo_config if spec.servo_config is not None else ServoProcessConfig()
+            return ProcessRobot(replace(base, robot=cfg))
         return UR5eRobot(cfg)
     except (OSError, RobotError) as exc:
         raise HardwareError(f"cannot connect to the UR5e at {spec.host}: {exc}") from exc
@@ -196,8 +207,6 @@ def build_rig_or_exit(spec: RigSpec) -> Rig:
 
 def reset_scene(env: Any, seed: int) -> None:
     """`SimEnv.reset` without its first render (the screen's own thread renders, see ThreadSimCamera)."""
-    from dataclasses import replace
-
     cfg = env.config
     env.config = replace(cfg, render=False)
     try:

@@ -2,9 +2,10 @@
 
 Every action goes the one way an action becomes motion (`drivers.motion.step_goal`): on the
 stand-in synchronously through `drivers.motion.stream_chunk` (its time advances only when it is
-stepped, so it stays deterministic); on a real arm through a `drivers.servo_loop.ServoLoop`
-that servos every control cycle from the episode's first step to its end, so the 500 Hz stream
-never waits for the 10 Hz loop (a UR controller halts the arm after 100 ms without a target).
+stepped, so it stays deterministic); on a real arm through a servo stream that servos every
+control cycle from the episode's first step to its end, so the 500 Hz stream never waits for the
+10 Hz loop (a UR controller halts the arm after 100 ms without a target): the UR5e's servo process
+(`drivers.ur5e.servo_process`) by default, or a `drivers.servo_loop.ServoLoop` thread.
 
 The robot is reached only through `HaltableRobot`: once `halt()` is called (any thread), the next
 servo command stops the arm instead, so the stop key halts it within one control cycle whatever
@@ -27,8 +28,9 @@ from sgdapp.drivers.interfaces import (
     RobotState,
     UnreachableTargetError,
 )
+from sgdapp.drivers.loop_stats import LoopStats
 from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, stream_chunk, stream_joint_move
-from sgdapp.drivers.servo_loop import ServoLoop
+from sgdapp.drivers.servo_loop import ServoStream, StreamingRobot, open_servo_stream
 from sgdapp.sim.workspace import sim_streamer_config
 
 log = logging.getLogger(__name__)
@@ -51,17 +53,19 @@ class HaltableRobot:
         self.cycles_after_halt = 0
         self.gripper_sent: float | None = None
 
-    def _gate(self) -> None:
+    def gate(self) -> None:
+        """Once halted: stop the arm and raise HaltedError (a stream in a servo process calls this
+        while the loop waits for cycles)."""
         if self.halted.is_set():
             self.robot.stop()
             raise HaltedError("stopped by the operator (stop key)")
 
     def servo_tcp(self, tcp: np.ndarray) -> None:
-        self._gate()
+        self.gate()
         self.robot.servo_tcp(tcp)
 
     def servo_joints(self, q: np.ndarray) -> None:
-        self._gate()
+        self.gate()
         self.robot.servo_joints(q)
 
     def sync(self) -> RobotState:
@@ -98,7 +102,7 @@ class RigEnv:
     """The `Env` of a rig at `control_hz`, plus what the recorder needs between episodes
     (jogging with `idle`, `pause`, `go_home`, `set_gripper`).
 
-    `servo_thread` (default: on for a real arm) streams from a `ServoLoop` owned by the env from
+    `servo_thread` (default: on for a real arm) streams from a servo stream owned by the env from
     the first step after `reset` until `end_episode`, `pause` or a halt. With `dry_run` a step
     observes but moves nothing.
     """
@@ -122,7 +126,9 @@ class RigEnv:
         self.last_target: np.ndarray | None = None
         """The TCP target (4x4, base frame) the last `step` executed; None when it moved nothing."""
         self.warning = ""
-        self._loop: ServoLoop | None = None
+        self._loop: ServoStream | None = None
+        self.loop_stats: LoopStats | None = None
+        """Set to a LoopStats to measure a servo thread's timing (benchmarks; a servo process keeps its own)."""
         if rig.kind == "sim" and rig.env is not None and rig.env.seed is None:
             reset_scene(rig.env, 0)  # a fresh MuJoCo model is not at home until its first reset
             self.streamer.reset(rig.robot.state().tcp)
@@ -182,7 +188,8 @@ class RigEnv:
             stream_chunk(self.robot, self.streamer, [action], step_duration=step_s)
             return
         if self._loop is None:
-            self._loop = ServoLoop(self.robot, self.streamer).__enter__()
+            self._loop = open_servo_stream(self.robot, self.streamer, inner=self.rig.robot, gate=self.robot.gate,
+                                           stats=self.loop_stats)
         self._loop.execute(action, step_s)
 
     def _end_stream(self) -> None:
@@ -201,7 +208,11 @@ class RigEnv:
         return self.robot.cycles_after_halt
 
     def halt(self) -> None:
+        """The stop key (any thread). A servo thread sees it at its next cycle; a servo process is
+        told at once, since the 10 Hz loop may be busy (inference) for a while before it looks."""
         self.halted.set()
+        if self._loop is not None and isinstance(self.rig.robot, StreamingRobot):
+            self.rig.robot.stop()
 
     def clear_halt(self) -> None:
         self.halted.clear()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from ruckig import InputParameter, OutputParameter, Result, Ruckig
@@ -111,6 +112,7 @@ class MotionStreamer:
         self._inp.target_position = self._target.tolist()
         self._finished = True
         self._fit_first = False  # the last plan's first trajectory was checked and fit the box
+        self._prepared = False  # the next cycle's point is already computed (`prepare`)
 
     # -- targets -------------------------------------------------------------------------------
 
@@ -122,6 +124,7 @@ class MotionStreamer:
         goal_yaw = self._target[3] if yaw is None else _unwrap(float(yaw), self._pos[3])
         self._target = np.array([*self.config.box.clamp(xyz), goal_yaw])
         self._finished = False
+        self._prepared = False
         return self._target.copy()
 
     @property
@@ -155,10 +158,23 @@ class MotionStreamer:
 
     # -- the per-cycle update ------------------------------------------------------------------
 
+    def prepare(self) -> None:
+        """Compute the next cycle's point now, so that the next `step` only takes it up.
+
+        A new target is where a cycle's work goes (Ruckig plans a new trajectory and the box check
+        may replan it several times): a streamer fed targets between cycles prepares them there,
+        off the cycle's critical path. Nothing moves until `step`, so the point is the same.
+        """
+        if not self._finished and not self._prepared:
+            self._plan()
+            self._prepared = True
+
     def step(self) -> np.ndarray:
         """Advance one control cycle; returns the TCP servo target (4x4)."""
-        if not self._finished:
-            self._plan()
+        if self._prepared or not self._finished:  # a prepared point is taken even if it ends the motion
+            if not self._prepared:
+                self._plan()
+            self._prepared = False
             out = self._out
             out.pass_to_input(self._inp)
             x, y, z, yaw = out.new_position
@@ -311,6 +327,15 @@ class JointLimits:
     jerk: float = 10.0
 
 
+@runtime_checkable
+class JointMover(Protocol):
+    """A robot that runs a joint move itself, every cycle on its own clock (the UR5e's servo
+    process); `stream_joint_move` hands the move over to it."""
+
+    def move_joints(self, q_goal: np.ndarray, limits: JointLimits = ..., timeout: float = ...,
+                    should_stop: Callable[[], bool] | None = None) -> RobotState: ...
+
+
 def stream_joint_move(robot: Robot, q_goal: np.ndarray, limits: JointLimits = JointLimits(),
                       timeout: float = 30.0, should_stop: Callable[[], bool] | None = None) -> RobotState:
     """Move to `q_goal` in joint space from wherever the arm is: a jerk-limited Ruckig trajectory
@@ -318,10 +343,13 @@ def stream_joint_move(robot: Robot, q_goal: np.ndarray, limits: JointLimits = Jo
 
     This is the way home from a pose the Cartesian stream cannot start from (outside the
     workspace box, or a tool orientation other than the cell's). `should_stop` is asked before
-    every cycle; once it answers True the arm is stopped and the move ends where it is. Raises
+    every cycle; once it answers True the arm is stopped and the move ends where it is. A robot
+    that moves its joints itself (`JointMover`) is handed the move. Raises
     RobotError if the goal is not finite or the move does not finish within `timeout` seconds of
     control time.
     """
+    if isinstance(robot, JointMover):
+        return robot.move_joints(q_goal, limits, timeout=timeout, should_stop=should_stop)
     q_goal = np.asarray(q_goal, dtype=np.float64).reshape(-1)
     if q_goal.shape != (6,) or not np.all(np.isfinite(q_goal)):
         raise RobotError(f"joint goal is not a finite 6-vector: {q_goal!r}")

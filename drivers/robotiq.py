@@ -7,6 +7,7 @@ only `SET`/`GET` lines with known variable names and integers are ever sent.
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import threading
@@ -15,6 +16,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 from sgdapp.drivers.interfaces import RobotError
+
+log = logging.getLogger(__name__)
 
 VARIABLES = frozenset({"ACT", "GTO", "ATR", "ADR", "FOR", "SPE", "POS", "STA", "PRE", "OBJ", "FLT"})
 
@@ -184,3 +187,43 @@ class RobotiqGripper:
             if time.monotonic() > deadline:
                 raise GripperError(f"gripper move did not finish within {timeout} s")
             time.sleep(0.01)
+
+
+class GripperPoller:
+    """The gripper's position, read by a thread every 20 ms, so reading it never waits on the socket.
+
+    A robot's `state()` runs every control cycle; a socket round trip to the gripper there would
+    cost the cycle its timing. A failing gripper (e-stop answers `?`, a lost socket) is retried
+    every 0.5 s and the last position kept.
+    """
+
+    def __init__(self, gripper: RobotiqGripper) -> None:
+        self.gripper = gripper
+        self.position = 0.0
+        self._closing = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Connect, activate and read the position once; then poll from a thread."""
+        self.gripper.connect()
+        self.gripper.activate()
+        self.position = self.gripper.position()
+        self._thread = threading.Thread(target=self._run, name="gripper-poll", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        failing = False
+        while not self._closing.wait(0.5 if failing else 0.02):
+            try:
+                self.position = self.gripper.position()
+                failing = False
+            except RobotError as exc:
+                if not failing and not self._closing.is_set():
+                    log.warning("gripper poll failed: %s", exc)
+                failing = True
+
+    def close(self) -> None:
+        self._closing.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        self.gripper.close()

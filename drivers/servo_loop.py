@@ -10,6 +10,10 @@ the 10 Hz loop only sets targets and waits for cycles to pass.
 The stand-in does not use it: its time only advances when it is stepped, so it is stepped
 synchronously (`drivers.motion.stream_chunk`) and stays deterministic. Both paths turn an
 action into a target the same way (`drivers.motion.step_goal`).
+
+A thread still shares the interpreter lock with the loop's work; the UR5e's default is a
+process of its own (`drivers.ur5e.servo_process`), whose `servo_stream` has this same interface
+(`ServoStream`). `open_servo_stream` picks whichever the robot offers.
 """
 
 from __future__ import annotations
@@ -18,14 +22,63 @@ import contextlib
 import os
 import sys
 import threading
+import time
+from collections.abc import Callable
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 from sgdapp.drivers.interfaces import Action, Robot, RobotError, RobotState
+from sgdapp.drivers.loop_stats import LoopStats
 from sgdapp.drivers.motion import MotionStreamer, step_goal
 
 
 class ServoLoopError(RobotError):
     """The servo thread did not keep up (no cycle within the wait's timeout); the arm was stopped."""
+
+
+class ServoStream(Protocol):
+    """What the 10 Hz loop drives for a whole episode: set targets, let control cycles pass.
+
+    A fault in the stream stops the arm and is raised by the next `execute`/`wait_cycles` and by
+    `__exit__`."""
+
+    @property
+    def cycles(self) -> int: ...
+
+    def state(self) -> RobotState: ...
+
+    def set_target(self, xyz: np.ndarray, yaw: float | None = None) -> None: ...
+
+    def wait_cycles(self, n: int) -> RobotState: ...
+
+    def execute(self, action: Action, step_duration: float) -> RobotState: ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+
+@runtime_checkable
+class StreamingRobot(Protocol):
+    """A robot that runs the stream itself (the UR5e's servo process): the loop gets a
+    `ServoStream` from it instead of servoing it from a thread. `gate` is the stop key's check
+    (it stops the arm and raises); `via` the robot facade gripper commands go through."""
+
+    def servo_stream(self, streamer: MotionStreamer, gate: Callable[[], None] | None = None,
+                     via: Robot | None = None) -> ServoStream: ...
+
+
+def open_servo_stream(robot: Robot, streamer: MotionStreamer, inner: Robot | None = None,
+                      gate: Callable[[], None] | None = None, stats: LoopStats | None = None) -> ServoStream:
+    """The stream for `robot` (a facade such as the app's halt gate), entered: the servo process's
+    when the robot underneath (`inner`) runs one (it keeps its own stats), else a `ServoLoop`
+    thread on `robot`, measuring into `stats` if given."""
+    base = inner if inner is not None else robot
+    if isinstance(base, StreamingRobot):
+        return base.servo_stream(streamer, gate=gate, via=robot).__enter__()
+    return ServoLoop(robot, streamer, stats=stats).__enter__()
 
 
 class ServoLoop:
@@ -37,9 +90,12 @@ class ServoLoop:
     raised, as the same exception object, by the next `execute`/`wait_cycles` and by `__exit__`.
     """
 
-    def __init__(self, robot: Robot, streamer: MotionStreamer, cycle_timeout: float = 1.0) -> None:
+    def __init__(self, robot: Robot, streamer: MotionStreamer, cycle_timeout: float = 1.0,
+                 stats: LoopStats | None = None) -> None:
         self.robot, self.streamer = robot, streamer
         self.cycle_timeout = cycle_timeout
+        self.stats = stats  # timing, for benchmarks (the same measures as the servo process's)
+        self._pending: list[float] = []  # send times of targets not yet served
         self._lock = threading.Lock()  # guards the streamer
         self._cond = threading.Condition()
         self._cycles = 0
@@ -57,11 +113,22 @@ class ServoLoop:
         with contextlib.suppress(OSError, AttributeError):
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
         try:
+            last_write: float | None = None
+            last_t: float | None = None
+            period = self.streamer.config.period
             while not self._stop.is_set():
                 with self._lock:
                     target = self.streamer.step()
+                    pending, self._pending = self._pending, []
                 self.robot.servo_tcp(target)
+                if self.stats is not None:
+                    last_write = self._measure(self.stats, last_write, pending)
                 state = self.robot.sync()
+                if self.stats is not None:
+                    self.stats.cycles += 1
+                    if last_t is not None:
+                        self.stats.missed += max(0, round((state.t - last_t) / period) - 1)
+                    last_t = state.t
                 with self._cond:
                     self._cycles += 1
                     self._state = state
@@ -73,6 +140,16 @@ class ServoLoop:
                 with self._cond:
                     self._error = exc
                     self._cond.notify_all()
+
+    @staticmethod
+    def _measure(stats: LoopStats, last_write: float | None, pending: list[float]) -> float:
+        now = time.monotonic()
+        if last_write is not None:
+            stats.period.add(now - last_write)
+            stats.period_error.add(abs(now - last_write - stats.nominal))
+        for sent in pending:
+            stats.target_latency.add(now - sent)
+        return now
 
     def __enter__(self) -> ServoLoop:
         # The GIL is handed between threads every `switchinterval` (5 ms by default) when the other
@@ -109,6 +186,7 @@ class ServoLoop:
     def set_target(self, xyz: np.ndarray, yaw: float | None = None) -> None:
         with self._lock:
             self.streamer.set_target(xyz, yaw)
+            self._pending.append(time.monotonic())
 
     def wait_cycles(self, n: int) -> RobotState:
         """Block until `n` more control cycles have run; raise the thread's fault if it failed."""
@@ -131,6 +209,7 @@ class ServoLoop:
         with self._lock:
             goal = step_goal(state, action, self.streamer)
             self.streamer.set_target(goal[:3], goal[3])
+            self._pending.append(time.monotonic())
         self.robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
         return self.wait_cycles(max(1, round(step_duration / self.streamer.config.period)))
 

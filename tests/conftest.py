@@ -48,6 +48,7 @@ def start_mock_ur():
             pytest.fail(f"mock-ur did not start: {line}{proc.stdout.read() if proc.poll() is not None else ''}")
         return MockPorts().offset(offset)
 
+    start.procs = procs  # a test may end its mock early (to read --stats)
     yield start
     for proc in procs:
         proc.terminate()

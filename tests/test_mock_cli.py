@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import socket
@@ -139,3 +140,46 @@ def test_mock_backed_by_the_stand_in_moves_the_sim_arm() -> None:
             assert env.robot.state().gripper > 0.9
     finally:
         mock.close()
+
+
+def test_cli_mock_fault_port_stats_and_cb3(tmp_path, start_mock_ur) -> None:
+    """`mock-ur --cb3 --fault-port N --stats F`: a 125 Hz controller whose faults a soak injects from
+    another process, writing what it measured when terminated."""
+    from sgdapp.drivers.interfaces import ProtectiveStopError
+    from sgdapp.drivers.mock_ur.fault_port import inject
+    from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig, RTDEConnectionError
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        fault_port = s.getsockname()[1]
+    stats = tmp_path / "mock.json"
+    ports = start_mock_ur(tmp_path, "--backend", "kinematic", "--cb3", "--unlock-delay", "0.2",
+                          "--fault-port", str(fault_port), "--stats", str(stats))
+    assert inject(fault_port, "no_such_fault").startswith("error: unknown fault")
+    watcher = RTDEClient(RTDEConfig(port=ports.rtde))
+    watcher.connect()
+    watcher.start()
+    try:
+        with UR5eRobot(UR5eConfig.for_ports(ports, power_on=True, use_gripper=False)) as robot:
+            assert robot.period == pytest.approx(1 / 125)
+            q = robot.state().q
+            for _ in range(10):
+                robot.servo_joints(q)
+                robot.sync()
+            assert inject(fault_port, "protective_stop") == "ok"
+            with pytest.raises(ProtectiveStopError):
+                for _ in range(50):
+                    robot.sync()
+            robot.recover_protective_stop(timeout=5.0)
+            assert inject(fault_port, f"drop_rtde keep {watcher.local_port}") == "ok"
+            with pytest.raises(RTDEConnectionError):
+                for _ in range(200):
+                    robot.sync()
+            assert watcher.wait_for_update().timestamp > 0  # the spared connection still streams
+    finally:
+        watcher.close()
+    proc = start_mock_ur.procs[-1]
+    proc.terminate()  # SIGTERM: the mock closes and writes --stats
+    proc.wait(10)
+    data = json.loads(stats.read_text())
+    assert data["frequency"] == 125.0 and data["servo_cycles"] >= 5 and data["cycles"] > 20

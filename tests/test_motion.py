@@ -162,3 +162,23 @@ def test_measured_deltas_wait_for_a_lagging_arm() -> None:
     assert abs(s.target[2] - (start[2, 3] - 0.02)) < 1e-9
     with pytest.raises(ValueError):
         stream_chunk(StuckArm(), s, acts, relative_to="sideways")
+
+
+def test_a_prepared_step_is_the_step_it_would_have_been() -> None:
+    """`prepare` moves a new target's planning between cycles; the stream must not change."""
+    from sgdapp.drivers.motion import MotionStreamer, StreamerConfig
+
+    start = np.eye(4)
+    start[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    start[:3, 3] = [0.3, 0.1, 0.4]
+    a, b = MotionStreamer(StreamerConfig(), start), MotionStreamer(StreamerConfig(), start)
+    rng = np.random.default_rng(3)
+    for k in range(400):
+        if k % 50 == 0 or k == 7:  # new targets, one of them tiny (done in one cycle)
+            goal = start[:3, 3] + (rng.uniform(-0.05, 0.05, 3) if k != 7 else 1e-7)
+            a.set_target(goal, 0.1 * k / 50)
+            b.set_target(goal, 0.1 * k / 50)
+            b.prepare()
+            b.prepare()  # twice is once
+        np.testing.assert_array_equal(a.step(), b.step())
+    assert a.finished == b.finished

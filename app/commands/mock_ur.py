@@ -9,8 +9,11 @@ from __future__ import annotations
 import argparse
 import errno
 import ipaddress
+import json
+import signal
 import sys
 import time
+from pathlib import Path
 
 from sgdapp.app.errors import CliError
 
@@ -27,6 +30,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unlock-delay", type=float, default=5.0,
                    help="seconds after a protective stop before it may be unlocked (real: 5)")
     p.add_argument("--seconds", type=float, default=0.0, help="exit after this long (0: until Ctrl-C)")
+    p.add_argument("--cb3", action="store_true",
+                   help="answer as a CB3 controller (version 3.15, 125 Hz) instead of an e-Series (5.11, 500 Hz)")
+    p.add_argument("--realtime", action="store_true",
+                   help="ask for SCHED_FIFO 10 scheduling (a controller's cycle is hard real time; below the "
+                        "servo process's 20; needs root or CAP_SYS_NICE, else a warning and normal scheduling)")
+    p.add_argument("--fault-port", type=int, default=None,
+                   help="open a loopback fault-injection port (protective_stop, drop_rtde, drop_gripper, ...: one "
+                        "line each; see drivers/mock_ur/fault_port.py) for soaks against the mock in its own process")
+    p.add_argument("--stats", type=Path, default=None,
+                   help="write the mock's timing and its client's missed cycles as JSON here on exit (benchmarks)")
     p.set_defaults(func=cmd_mock_ur)
 
 
@@ -55,6 +68,10 @@ def _bind_error(host: str, offset: int, exc: OSError) -> str:
     return f"cannot bind the mock's ports on {host} (offset {offset}): {exc}; try --port-offset"
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def cmd_mock_ur(args: argparse.Namespace) -> int:
     from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
 
@@ -69,24 +86,59 @@ def cmd_mock_ur(args: argparse.Namespace) -> int:
         raise CliError("--port-offset must keep every port below 65536")
     if not args.unlock_delay >= 0:
         raise CliError("--unlock-delay must be >= 0")
+    if args.stats is not None and not args.stats.parent.is_dir():
+        raise CliError(f"--stats: folder {args.stats.parent} does not exist")
     backend, ik = _backend(args)
     ports = MockPorts().offset(args.port_offset)
-    mock = MockURController(backend, MockConfig(host=args.host, ports=ports, powered=args.powered,
+    version = (3, 15, 7, 106331) if args.cb3 else MockConfig.version
+    mock = MockURController(backend, MockConfig(host=args.host, ports=ports, powered=args.powered, version=version,
                                                 protective_unlock_delay=args.unlock_delay), ik=ik)
+    priority = ""
+    if args.realtime:
+        from sgdapp.drivers.realtime import PriorityRequest, raise_priority
+
+        # Below a servo process's SCHED_FIFO 20: a controller is hardware of its own and never takes
+        # a CPU from its client; above everything at normal priority.
+        priority = raise_priority(PriorityRequest("fifo", fifo=10))
+        if not priority.startswith("SCHED_FIFO"):
+            print(f"warning: --realtime: no SCHED_FIFO here, running with {priority}", file=sys.stderr)
+        # The control thread waits for the interpreter lock behind the RTDE, dashboard and gripper
+        # threads; a short switch interval bounds that wait (5 ms by default, 2.5 cycles).
+        sys.setswitchinterval(0.0005)
+    # A terminate (SIGTERM, what test fixtures and benchmarks send) ends the mock as Ctrl-C does,
+    # through the `finally` below that closes the servers and writes --stats.
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         mock.start()
     except OSError as exc:
         raise CliError(_bind_error(args.host, args.port_offset, exc)) from exc
+    faults = None
+    if args.fault_port is not None:
+        from sgdapp.drivers.mock_ur.fault_port import FaultPort
+
+        try:
+            faults = FaultPort(mock, "127.0.0.1", args.fault_port).start()  # loopback whatever --host says
+        except OSError as exc:
+            mock.close()
+            raise CliError(f"cannot bind the fault port 127.0.0.1:{args.fault_port}: {exc}") from exc
     p = mock.ports
     print(f"mock UR controller on {args.host}: RTDE {p.rtde}, dashboard {p.dashboard}, "
           f"script {p.primary}/{p.secondary}/{p.realtime}, gripper {p.gripper} "
-          f"(backend {args.backend}, task {args.task}); Ctrl-C to stop", flush=True)
+          f"(backend {args.backend}, task {args.task}, {mock.frequency:.0f} Hz"
+          f"{', ' + priority if priority else ''}{f', faults {faults.port}' if faults else ''}); Ctrl-C to stop",
+          flush=True)
     try:
         t_end = time.monotonic() + args.seconds if args.seconds > 0 else None
         while t_end is None or time.monotonic() < t_end:
             time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
     finally:
+        if faults is not None:
+            faults.close()
         mock.close()
         if mock.cycle_overruns:
             print(f"mock: {mock.cycle_overruns} control cycles overran", file=sys.stderr)
+        if args.stats is not None:
+            args.stats.write_text(json.dumps({**mock.stats(), "priority": priority or "normal"}, indent=1))
     return 0

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from sgdapp.drivers.interfaces import Robot, RobotError, RobotState
+from sgdapp.drivers.loop_stats import Histogram
 from sgdapp.drivers.mock_ur import ur_rtde_control
 from sgdapp.drivers.mock_ur.dashboard import (
     IDLE,
@@ -186,6 +187,17 @@ class MockURController:
         self._thread: threading.Thread | None = None
         self.cycle_overruns = 0
         self._lost_cycles = 0
+        # Measured for benchmarks (`stats()`): how late each cycle started, and how long an RTDE input
+        # package waited between arriving and the cycle that applied it.
+        self.cycle_lateness = Histogram()
+        self.input_delay = Histogram()
+        self._cycles_run = 0
+        self._last_streamed: float | None = None
+        self._servo_cycles_total = 0
+        self._stale_total = 0
+        self._missed_total = 0
+        self._longest_stale = 0
+        self._halts_total: dict[str, int] = {}
         self.gripper = GripperEmulator(backend)
         host, ports = self.config.host, self.config.ports
         self._servers = {
@@ -273,12 +285,35 @@ class MockURController:
             self.robot_mode = IDLE
             self.gripper.estopped = False
 
-    def drop_connections(self) -> None:
-        """Close every client connection on every port (the servers keep listening)."""
-        for server in self._servers.values():
-            server.drop_clients()
+    def drop_connections(self, *names: str, keep: frozenset[int] = frozenset()) -> None:
+        """Close every client connection on the named ports (rtde, dashboard, primary, secondary,
+        realtime, gripper; all when none are named), but those from client ports in `keep`; the
+        servers keep listening."""
+        unknown = set(names) - set(self._servers)
+        if unknown:
+            raise ValueError(f"unknown ports {sorted(unknown)}")
+        for name, server in self._servers.items():
+            if not names or name in names:
+                server.drop_clients(keep)
 
     # -- observation for tests -----------------------------------------------------------------
+    def stats(self) -> dict[str, object]:
+        """What this controller measured of its own timing and of its client's (benchmarks)."""
+        prog = self.program
+        return {
+            "frequency": self.frequency, "cycles": self._cycles_run, "overruns": self.cycle_overruns,
+            "cycle_lateness_ms": self.cycle_lateness.summary(),
+            "input_delay_ms": self.input_delay.summary(),
+            # Cycles our control program began while servoing, those without a fresh target from the
+            # client, and those of them where the client had had at least half a period since the last
+            # state package (the others are the mock's own lateness), over every program this mock ran.
+            "servo_cycles": self._servo_cycles_total + (prog.servo_cycles if prog else 0),
+            "stale_servo_cycles": self._stale_total + (prog.stale_servo_cycles if prog else 0),
+            "missed_servo_cycles": self._missed_total + (prog.missed_servo_cycles if prog else 0),
+            "longest_stale_run": max(self._longest_stale, prog.longest_stale_run if prog else 0),
+            "halts": _merged(self._halts_total, prog.halts if prog else {}),
+        }
+
 
     def robot_state(self) -> RobotState:
         with self._lock:
@@ -296,10 +331,12 @@ class MockURController:
         period = self.period
         next_t = time.monotonic()
         while self._running:
+            self.cycle_lateness.add(max(0.0, time.monotonic() - next_t))
             try:
                 self._cycle()
             except Exception:
                 log.exception("mock controller cycle failed")
+            self._cycles_run += 1
             next_t += period
             delay = next_t - time.monotonic()
             if delay > 0:
@@ -310,6 +347,7 @@ class MockURController:
                 self.cycle_overruns += lost
                 self._lost_cycles += lost
                 next_t = time.monotonic()
+                time.sleep(0)  # let the RTDE threads take in what arrived while this one was late
 
     def _cycle(self) -> None:
         now = time.monotonic()
@@ -348,6 +386,7 @@ class MockURController:
         for conn in conns:
             if conn.started:
                 self._stream_to(conn, snapshot)
+        self._last_streamed = time.monotonic()
 
     def _stream_to(self, conn: _RTDEConnection, snapshot: collections.abc.Mapping[str, object]) -> None:
         """One client's due packages; a failure stops that client only, never the others."""
@@ -363,7 +402,8 @@ class MockURController:
         q = self._input_queue
         changed = False
         while q and q[0][0] <= now - self.faults.latency:
-            _, package = q.popleft()
+            arrived, package = q.popleft()
+            self.input_delay.add(now - arrived)
             self._inputs.update(package)
             self._input_written.update(dict.fromkeys(package, now))
             self.io.apply(package, self._inputs)
@@ -402,7 +442,8 @@ class MockURController:
         target = np.array([self._inputs[f"input_double_register_{i}"] for i in regs.targets], dtype=float)
         if not self._program_playing:
             return prog.hold(now).q  # finish a safety deceleration, then stay
-        cmd = prog.step(seq, mode, target, lambda p, qn: self._ik(pose_to_matrix(p), qn), now)
+        window = now - self._last_streamed if self._last_streamed is not None else None
+        cmd = prog.step(seq, mode, target, lambda p, qn: self._ik(pose_to_matrix(p), qn), now, window)
         self._outputs_regs[f"output_int_register_{regs.state}"] = int(prog.state)
         self._outputs_regs[f"output_int_register_{regs.echo}"] = int(prog.echo)
         return cmd.q
@@ -483,13 +524,25 @@ class MockURController:
                 return
             cfg = replace(cfg)
             self.ur_rtde = None
+            self._retire_program()
             self.program = ProgramEmulator(cfg, self._q_cmd)
             self.program_name = urscript.PROGRAM_NAME
             self._outputs_regs[f"output_int_register_{cfg.registers.state}"] = int(self.program.state)
             self._program_playing = True
 
+    def _retire_program(self) -> None:
+        """Keep the counts of a program being replaced (a reconnecting client uploads a new one)."""
+        prog = self.program
+        if prog is not None:
+            self._servo_cycles_total += prog.servo_cycles
+            self._stale_total += prog.stale_servo_cycles
+            self._missed_total += prog.missed_servo_cycles
+            self._longest_stale = max(self._longest_stale, prog.longest_stale_run)
+            self._halts_total = _merged(self._halts_total, prog.halts)
+
     def _start_ur_rtde(self, offset: int) -> None:
         """ur_rtde's control script replaces whatever ran; the caller holds the lock."""
+        self._retire_program()
         self.program = None
         self.ur_rtde = UrRtdeControl(offset, self._q_cmd, self._ik, self.period, time.monotonic())
         self.program_name = ur_rtde_control.PROGRAM_NAME
@@ -644,6 +697,10 @@ _DEFAULT_OUTPUTS: dict[str, object] = {
     "target_gravity": (0.0, 0.0, -9.82),  # m/s^2 in the base frame, base mounted upright
     "target_execution_time": 0.2,
 }
+
+
+def _merged(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    return {k: a.get(k, 0) + b.get(k, 0) for k in {*a, *b}}
 
 
 def _finite(value: object) -> bool:

@@ -83,13 +83,15 @@ class TcpServer:
             with contextlib.suppress(OSError):
                 client.close()
 
-    def drop_clients(self) -> None:
-        """Close every client connection (fault injection), keep listening."""
+    def drop_clients(self, keep: frozenset[int] = frozenset()) -> None:
+        """Close every client connection (fault injection), keep listening. `keep`: the client-side
+        port numbers of connections to leave alone (a soak's own observer)."""
         with self._lock:
             clients = list(self._clients)
         for c in clients:
             with contextlib.suppress(OSError):
-                c.shutdown(socket.SHUT_RDWR)
+                if c.getpeername()[1] not in keep:
+                    c.shutdown(socket.SHUT_RDWR)
 
     def close(self) -> None:
         self._closing = True

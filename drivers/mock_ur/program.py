@@ -69,7 +69,16 @@ class ProgramEmulator:
         self._actual: tuple[np.ndarray, np.ndarray] | None = None  # the arm's (q, qd), last seen
         self._last: Command | None = None  # the latest command, until taken
         self.servo_log: list[tuple[int, float]] = []  # (seq, monotonic time) when first servoed
+        # What a controller sees of its client: cycles that began servoing, those of them without a
+        # fresh target (the client missed the cycle), the longest run of those, and halts by code.
+        self.servo_cycles = 0
+        self.stale_servo_cycles = 0
+        self.missed_servo_cycles = 0  # stale although the client had had half a period since the last state
+        self.longest_stale_run = 0
+        self.halts: dict[str, int] = {}
         self._fresh_at: float | None = None
+        self._late_run = 0  # consecutive cycles this mock started late (it was not scheduled)
+        self._since_late = 3  # cycles since its last late one
         self._last_now: float | None = None
 
     def observe(self, q: np.ndarray, qd: np.ndarray) -> None:
@@ -88,6 +97,7 @@ class ProgramEmulator:
         self._braking = True
 
     def _halt(self, code: ProgramState) -> None:
+        self.halts[code.name] = self.halts.get(code.name, 0) + 1
         self.state = code
         self._brake(self.config.stop_deceleration)
 
@@ -131,13 +141,21 @@ class ProgramEmulator:
         return cmd
 
     def step(self, seq: int, mode: int, target: np.ndarray,
-             ik: Callable[[np.ndarray, np.ndarray], np.ndarray], now: float) -> Command:
-        """One controller cycle. `ik(pose6, q_near)` plays get_inverse_kin."""
+             ik: Callable[[np.ndarray, np.ndarray], np.ndarray], now: float, window: float | None = None) -> Command:
+        """One controller cycle. `ik(pose6, q_near)` plays get_inverse_kin. `window`: how long the
+        client has had since the last state package went out (a late mock shortens it: a stale
+        target counts as the client's miss only when the window was at least half a period; a
+        cycle's own work takes the rest)."""
         cfg = self.config
         # A real controller's cycles are hard real time; the mock's thread is not. Use elapsed
         # wall time for the watchdog and the braking so that a starved mock still stops on time.
-        dt = cfg.dt if self._last_now is None else min(max(now - self._last_now, cfg.dt), 10 * cfg.dt)
+        raw = cfg.dt if self._last_now is None else now - self._last_now
+        dt = min(max(raw, cfg.dt), 10 * cfg.dt)
         self._last_now = now
+        if raw > 2.5 * cfg.dt:
+            self._late_run, self._since_late = self._late_run + 1, 0
+        else:
+            self._late_run, self._since_late = 0, self._since_late + 1
         if self.last_seq is None:
             self.last_seq = seq
             self._fresh_at = now
@@ -150,6 +168,13 @@ class ProgramEmulator:
             self.stale += 1
             fresh = False
         self.echo = seq
+        if self.state == ProgramState.SERVOING:
+            self.servo_cycles += 1
+            if not fresh:
+                self.stale_servo_cycles += 1
+                self.longest_stale_run = max(self.longest_stale_run, self.stale)
+                if window is not None and window >= 0.5 * cfg.dt:
+                    self.missed_servo_cycles += 1
         if self.state.halted:
             if mode == Mode.IDLE and self.stale == 0:
                 self.state = ProgramState.READY
@@ -162,7 +187,12 @@ class ProgramEmulator:
                 self._brake(cfg.stop_deceleration)
             self.state = ProgramState.READY
             return self._hold(dt)
-        if now - (self._fresh_at or now) > cfg.watchdog:
+        # On a cycle of its own that started late and the two after it, the mock gives its RTDE
+        # threads time to read what the client wrote meanwhile: a starved mock must not halt a healthy
+        # client whose packages wait unread in the socket (a controller's cycle is never late). A dead
+        # client is halted at most three cycles later than on time, even if every cycle is late.
+        deferred = self._since_late <= 2 and self._late_run <= 3
+        if now - (self._fresh_at or now) > cfg.watchdog and not deferred:
             self._halt(ProgramState.HALT_WATCHDOG)
             return self._hold(dt)
         if mode not in (Mode.SERVO_JOINTS, Mode.SERVO_TCP):

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 from sgdapp.drivers import interfaces
 from sgdapp.drivers.interfaces import RobotError, RobotState, UnreachableTargetError
-from sgdapp.drivers.robotiq import RobotiqConfig, RobotiqGripper
+from sgdapp.drivers.robotiq import GripperPoller, RobotiqConfig, RobotiqGripper
 from sgdapp.drivers.transforms import matrix_to_pose, matrix_to_rotvec, pose_to_matrix
 from sgdapp.drivers.ur5e import urscript
 from sgdapp.drivers.ur5e.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, DashboardConfig
@@ -33,6 +33,18 @@ log = logging.getLogger(__name__)
 
 ROBOT_MODE_RUNNING, ROBOT_MODE_IDLE, ROBOT_MODE_POWER_OFF = 7, 5, 3
 RUNTIME_PLAYING = 2
+
+
+def robot_state(t: float, q: np.ndarray, qd: np.ndarray, tcp_pose: np.ndarray, gripper: float,
+                finger_stroke: float) -> RobotState:
+    """A `RobotState` from controller fields (TCP as x, y, z, axis-angle) and the gripper opening;
+    the fingertips are placed either side of the TCP along its y axis."""
+    tcp = pose_to_matrix(tcp_pose)
+    half = 0.5 * finger_stroke * (1.0 - gripper)
+    y = tcp[:3, 1]
+    tips = np.stack([tcp[:3, 3] + y * half, tcp[:3, 3] - y * half])
+    return RobotState(t=float(t), q=np.array(q, dtype=np.float64), qd=np.array(qd, dtype=np.float64),
+                      tcp=tcp, gripper=gripper, fingertips=tips)
 
 
 class ProtectiveStopError(interfaces.ProtectiveStopError):
@@ -81,6 +93,7 @@ class UR5eConfig:
     max_tcp_jump: float = 0.05  # m: a TCP target this far from the TCP is refused
     max_tcp_turn: float = 0.5  # rad: likewise for the TCP orientation
     finger_stroke: float = 0.085  # m, 2F-85; fingertips are placed either side of the TCP
+    rtde_reader_thread: bool = True  # False: sync() reads the socket itself (the servo process)
 
     @staticmethod
     def for_ports(ports: ControllerPorts, host: str = "127.0.0.1", **overrides: Any) -> UR5eConfig:
@@ -98,7 +111,8 @@ class UR5eRobot:
         cfg = self.config
         self.rtde = RTDEClient(RTDEConfig(host=cfg.host, port=cfg.rtde_port, frequency=cfg.frequency,
                                           connect_timeout=cfg.connect_timeout,
-                                          extra_outputs=tuple(cfg.program.registers.output_names())))
+                                          extra_outputs=tuple(cfg.program.registers.output_names()),
+                                          reader_thread=cfg.rtde_reader_thread))
         self.dashboard = (DashboardClient(DashboardConfig(cfg.host, cfg.dashboard_port, cfg.connect_timeout))
                           if cfg.use_dashboard else None)
         self.gripper = (RobotiqGripper(RobotiqConfig(cfg.host, cfg.gripper_port, cfg.connect_timeout))
@@ -114,9 +128,7 @@ class UR5eRobot:
         self._mode = Mode.IDLE
         self._wrote = False
         self._lock = threading.RLock()
-        self._gripper_pos = 0.0
-        self._poller: threading.Thread | None = None
-        self._closing = threading.Event()
+        self._poller = GripperPoller(self.gripper) if self.gripper is not None else None
         self._connected = False
         if connect:
             self.connect()
@@ -141,12 +153,7 @@ class UR5eRobot:
             self._ensure_powered()
             self._check_safety(self.rtde.latest())
             self.start_program()
-            if self.gripper is not None:
-                self.gripper.connect()
-                self.gripper.activate()
-                self._gripper_pos = self.gripper.position()
-                self._poller = threading.Thread(target=self._poll_gripper, name="ur5e-gripper",
-                                                daemon=True)
+            if self._poller is not None:
                 self._poller.start()
             self._connected = True
         except BaseException:
@@ -205,7 +212,6 @@ class UR5eRobot:
         self._shutdown(quiet=False)
 
     def _shutdown(self, quiet: bool) -> None:
-        self._closing.set()
         if self.rtde.connected and self._inputs >= 0:
             try:
                 self._write(Mode.STOP, self._last_target if self._last_target is not None else np.zeros(6))
@@ -221,10 +227,8 @@ class UR5eRobot:
                     log.warning("dashboard stop failed: %s", exc)
             self.dashboard.close()
         self.rtde.close()
-        if self.gripper is not None:
-            self.gripper.close()
         if self._poller is not None:
-            self._poller.join(timeout=1.0)
+            self._poller.close()
         self._connected = False
 
     def __enter__(self) -> UR5eRobot:
@@ -252,12 +256,9 @@ class UR5eRobot:
         return self._program_state(self.rtde.latest())
 
     def _to_robot_state(self, st: ControllerState) -> RobotState:
-        tcp = pose_to_matrix(st.actual_tcp_pose)
-        half = 0.5 * self.config.finger_stroke * (1.0 - self._gripper_pos)
-        y = tcp[:3, 1]
-        tips = np.stack([tcp[:3, 3] + y * half, tcp[:3, 3] - y * half])
-        return RobotState(t=st.timestamp, q=st.actual_q.copy(), qd=st.actual_qd.copy(), tcp=tcp,
-                          gripper=self._gripper_pos, fingertips=tips)
+        gripper = self._poller.position if self._poller is not None else 0.0
+        return robot_state(st.timestamp, st.actual_q, st.actual_qd, st.actual_tcp_pose, gripper,
+                           self.config.finger_stroke)
 
     def state(self) -> RobotState:
         return self._to_robot_state(self.rtde.latest())
@@ -271,11 +272,13 @@ class UR5eRobot:
                 "protective stop: the controller stopped the arm. Recovery: "
                 + " ".join(f"({i + 1}) {s}" for i, s in enumerate(PROTECTIVE_STOP_RECOVERY)))
 
-    def _check_program(self, st: ControllerState) -> None:
+    def _check_program(self, st: ControllerState, halts: bool = True) -> None:
         self._check_safety(st)
         if st.runtime_state != RUNTIME_PLAYING:
             raise ControlProgramError("the control program is not running (stopped on the pendant or "
                                       "by the dashboard); call start_program()")
+        if not halts:
+            return
         ps = self._program_state(st)
         if ps.halted and ps != ProgramState.HALT_STOP and self._mode != Mode.STOP:
             self._mode = Mode.STOP
@@ -285,6 +288,24 @@ class UR5eRobot:
                 raise ControlProgramError("target outside the joint limits on the controller; arm halted")
             raise ControlProgramError("control program watchdog: no fresh target within "
                                       f"{self.config.program.watchdog * 1000:.0f} ms; arm halted")
+
+    def check_state(self, st: ControllerState, halts: bool = True) -> None:
+        """`sync`'s checks on a state package the caller read itself (the servo process waits for
+        its packages its own way): raise what a halt, a stop or a stopped program means. With
+        `halts=False` (nothing is being servoed) only safety stops and a stopped program: a halt of
+        the program is raised by the next servo command, as `sync` and `servo_*` do."""
+        self._check_program(st, halts)
+
+    @property
+    def sequence(self) -> int:
+        """The sequence number of the last package written (the program echoes it back)."""
+        return self._seq
+
+    def echo_of(self, st: ControllerState) -> int:
+        return self._echo(st)
+
+    def program_state_of(self, st: ControllerState) -> ProgramState:
+        return self._program_state(st)
 
     def sync(self) -> RobotState:
         """Wait for the next state package; keep the watchdog fed with the current target."""
@@ -409,18 +430,6 @@ class UR5eRobot:
         if not all(np.isfinite(v) for v in (position, speed, force)):
             raise RobotError("gripper command is not finite")
         self.gripper.move(position, speed, force)
-
-    def _poll_gripper(self) -> None:
-        assert self.gripper is not None
-        failing = False
-        while not self._closing.wait(0.5 if failing else 0.02):
-            try:
-                self._gripper_pos = self.gripper.position()
-                failing = False
-            except RobotError as exc:  # e-stop ('?') or a lost socket: keep trying, slowly
-                if not failing and not self._closing.is_set():
-                    log.warning("gripper poll failed: %s", exc)
-                failing = True
 
     # -- recovery ------------------------------------------------------------------------------
 

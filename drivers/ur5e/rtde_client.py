@@ -3,6 +3,10 @@
 Our own implementation (no RTDE library) so that every byte the app sends a controller is ours
 and is exercised against the mock controller in tests. The reader thread keeps only the latest
 state (a slow consumer skips packets, as the controller does) and wakes `wait_for_update`.
+
+Without the reader thread (`RTDEConfig.reader_thread=False`, the servo process's choice) the
+caller's own `wait_for_update`/`poll_update` read the socket: one thread, one wake-up per cycle
+instead of two, and no hand-over of the GIL between a reader and the loop.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NoReturn
 
 import numpy as np
 from sgdapp.drivers.interfaces import RobotError
@@ -100,6 +105,7 @@ class RTDEConfig:
     extra_outputs: tuple[str, ...] = ()
     reconnect_attempts: int = 3
     reconnect_backoff: float = 0.2  # s, doubled per attempt
+    reader_thread: bool = True  # False: the caller's wait_for_update/poll_update read the socket
 
 
 class RTDEClient:
@@ -189,8 +195,9 @@ class RTDEClient:
         self._sock.settimeout(self.config.stream_timeout)
         self._running = True
         self._error = None
-        self._reader = threading.Thread(target=self._read_loop, name="rtde-reader", daemon=True)
-        self._reader.start()
+        if self.config.reader_thread:
+            self._reader = threading.Thread(target=self._read_loop, name="rtde-reader", daemon=True)
+            self._reader.start()
         self.wait_for_update(timeout=self.config.stream_timeout)
 
     def close(self) -> None:
@@ -235,6 +242,19 @@ class RTDEClient:
         self.close()
 
     @property
+    def local_port(self) -> int:
+        """This end's TCP port (how the controller side tells connections apart)."""
+        if self._sock is None:
+            raise RTDEConnectionError("RTDE client is not connected")
+        return int(self._sock.getsockname()[1])
+
+    def fileno(self) -> int:
+        """The socket's descriptor, to wait on it together with other things (select)."""
+        if self._sock is None:
+            raise RTDEConnectionError("RTDE client is not connected")
+        return self._sock.fileno()
+
+    @property
     def connected(self) -> bool:
         return self._sock is not None and self._running and self._error is None
 
@@ -251,6 +271,8 @@ class RTDEClient:
     def wait_for_update(self, timeout: float | None = None) -> ControllerState:
         """Block until a state newer than the current one arrives (one control cycle)."""
         timeout = self.config.stream_timeout if timeout is None else timeout
+        if not self.config.reader_thread:
+            return self._read_until_new(timeout)
         with self._cond:
             count = self._count
             ok = self._cond.wait_for(lambda: self._count != count or self._error is not None
@@ -259,6 +281,79 @@ class RTDEClient:
         if not ok:
             raise RTDEConnectionError(f"no RTDE state for {timeout:.2f} s (stream stalled)")
         return self.latest()
+
+    def poll_update(self) -> bool:
+        """Without a reader thread: take whatever has arrived, without waiting; True when a newer
+        state came with it."""
+        if self.config.reader_thread:
+            raise RTDEError("poll_update is for a client without a reader thread")
+        count = self._count
+        self._receive(None)
+        return self._count != count
+
+    def _read_until_new(self, timeout: float) -> ControllerState:
+        """The reader thread's work, in the caller: receive until a newer data package is in.
+
+        One recv takes every byte that has arrived, so a late caller gets the backlog at once and
+        keeps its newest package (the older ones are skipped, as the controller skips for a slow
+        reader).
+        """
+        count = self._count
+        deadline = time.monotonic() + timeout
+        while self._count == count:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise RTDEConnectionError(f"no RTDE state for {timeout:.2f} s (stream stalled)")
+            self._receive(remaining)
+            if not self._running:
+                raise RTDEConnectionError("the controller paused the RTDE stream")
+        return self.latest()
+
+    def _receive(self, timeout: float | None) -> None:
+        """One recv (None: without waiting) and its parse; a failed stream is failed for good."""
+        self._raise_if_failed()
+        sock = self._sock
+        assert sock is not None
+        try:
+            if timeout is None:
+                data = sock.recv(65536, socket.MSG_DONTWAIT)
+            else:
+                sock.settimeout(timeout)
+                data = sock.recv(65536)
+        except (BlockingIOError, TimeoutError):
+            return
+        except OSError as exc:
+            self._fail(exc)
+        if not data:
+            self._fail(RTDEConnectionError("controller closed the connection"))
+        try:
+            self._consume(data)
+        except rp.RTDEProtocolError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> NoReturn:
+        self._error = exc
+        log.error("RTDE stream lost: %s", exc)
+        raise RTDEConnectionError(f"RTDE connection lost: {exc}") from exc
+
+    def _consume(self, data: bytes) -> None:
+        """Parse received bytes: the newest data package becomes `latest`; messages are logged."""
+        assert self._output_recipe is not None
+        now = time.monotonic()
+        newest: dict[str, object] | None = None
+        for pkt in self._parser.feed(data):
+            if pkt.ptype == rp.DATA_PACKAGE:
+                newest = self._output_recipe.unpack(pkt.payload)
+            elif pkt.ptype == rp.TEXT_MESSAGE:
+                self._on_message(rp.unpack_text_message(pkt.payload))
+            elif pkt.ptype == rp.CONTROL_PACKAGE_PAUSE:
+                self._running = False
+        if newest is not None:
+            state = ControllerState.from_values(newest, now)
+            with self._cond:
+                self._latest = state
+                self._count += 1
+                self._cond.notify_all()
 
     @property
     def packets_received(self) -> int:
@@ -273,7 +368,6 @@ class RTDEClient:
     def _read_loop(self) -> None:
         sock = self._sock
         assert sock is not None and self._output_recipe is not None
-        recipe = self._output_recipe
         try:
             while self._running:
                 try:
@@ -283,21 +377,7 @@ class RTDEClient:
                         f"no data for {self.config.stream_timeout:.2f} s") from exc
                 if not data:
                     raise RTDEConnectionError("controller closed the connection")
-                now = time.monotonic()
-                newest: dict[str, object] | None = None
-                for pkt in self._parser.feed(data):
-                    if pkt.ptype == rp.DATA_PACKAGE:
-                        newest = recipe.unpack(pkt.payload)
-                    elif pkt.ptype == rp.TEXT_MESSAGE:
-                        self._on_message(rp.unpack_text_message(pkt.payload))
-                    elif pkt.ptype == rp.CONTROL_PACKAGE_PAUSE:
-                        return
-                if newest is not None:
-                    state = ControllerState.from_values(newest, now)
-                    with self._cond:
-                        self._latest = state
-                        self._count += 1
-                        self._cond.notify_all()
+                self._consume(data)  # a pause reply ends the loop (close() sent the pause)
         except (OSError, rp.RTDEProtocolError, RTDEError) as exc:
             if self._running:
                 self._error = exc
