@@ -1,7 +1,8 @@
 """`RigEnv`: a rig (the real arm or the stand-in's) as an `Env`, for deploying, recording and jogging.
 
-Every action goes the one way an action becomes motion (`drivers.motion.step_goal`): on the
-stand-in synchronously through `drivers.motion.stream_chunk` (its time advances only when it is
+Every action goes the one way an action becomes motion (`drivers.motion.step_goal`: the delta on
+the measured TCP; an operator's jog through `teleop_step` adds to the stream's target instead): on
+the stand-in synchronously through `drivers.motion.stream_chunk` (its time advances only when it is
 stepped, so it stays deterministic); on a real arm through a servo stream that servos every
 control cycle from the episode's first step to its end, so the 500 Hz stream never waits for the
 10 Hz loop (a UR controller halts the arm after 100 ms without a target): the UR5e's servo process
@@ -29,7 +30,14 @@ from sgdapp.drivers.interfaces import (
     UnreachableTargetError,
 )
 from sgdapp.drivers.loop_stats import LoopStats
-from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, stream_chunk, stream_joint_move
+from sgdapp.drivers.motion import (
+    MotionStreamer,
+    StreamerConfig,
+    WorkspaceBox,
+    actions_to_targets,
+    stream_chunk,
+    stream_joint_move,
+)
 from sgdapp.drivers.servo_loop import ServoStream, StreamingRobot, open_servo_stream
 from sgdapp.sim.workspace import sim_streamer_config
 
@@ -155,10 +163,13 @@ class RigEnv:
 
     def step(self, action: Action) -> Observation:
         """One control step. A halt ends it early with the arm stopped (then `done` is true)."""
+        return self._step(action, jog=False)
+
+    def _step(self, action: Action, jog: bool) -> Observation:
         self.last_target = None
         if not self.dry_run and not self.halted.is_set():
             try:
-                self._move(action)
+                self._move(action, jog)
                 self.last_target = self.streamer.target_pose()
             except HaltedError:  # the operator's stop, not a fault: the arm is stopped, the episode over
                 self._end_stream()
@@ -182,15 +193,28 @@ class RigEnv:
         self.streamer.reset(self.rig.robot.state().tcp)
 
     # -- motion ----------------------------------------------------------------------------------
-    def _move(self, action: Action) -> None:
+    def _move(self, action: Action, jog: bool = False) -> None:
+        """One step's motion. A policy's or expert's delta applies to the measured TCP (`step_goal`);
+        an operator's jog (`jog`) to the stream's own target, so that every press is carried out in
+        full: at a real arm's stream limits a 1 cm jog takes about 0.3 s, several 10 Hz steps, and
+        applied to the measured TCP each later step (a zero action too) would retarget the stream
+        to where the arm had got so far and cut the rest of the jog off."""
         step_s = 1.0 / self.control_hz
         if not self.servo_thread:
-            stream_chunk(self.robot, self.streamer, [action], step_duration=step_s)
+            stream_chunk(self.robot, self.streamer, [action], step_duration=step_s,
+                         relative_to="target" if jog else "measured")
             return
         if self._loop is None:
             self._loop = open_servo_stream(self.robot, self.streamer, inner=self.rig.robot, gate=self.robot.gate,
                                            stats=self.loop_stats)
-        self._loop.execute(action, step_s)
+        if not jog:
+            self._loop.execute(action, step_s)
+            return
+        target = self.streamer.target
+        goal = actions_to_targets(target[:3], [action], self.streamer.config, target[3])[0]
+        self._loop.set_target(goal[:3], goal[3])
+        self.robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
+        self._loop.wait_cycles(max(1, round(step_s / self.streamer.config.period)))
 
     def _end_stream(self) -> None:
         """End the servo thread, if one runs (the arm keeps its last target until told otherwise)."""
@@ -240,10 +264,11 @@ class RigEnv:
             self.streamer.reset(self.rig.robot.state().tcp)
 
     def teleop_step(self, action: Action) -> Observation:
-        """`step` for an operator: an unreachable target holds the arm with a warning instead of
-        ending the episode (the operator jogs elsewhere)."""
+        """`step` for an operator: the jog adds to the stream's target (not to the measured TCP; see
+        `_move`), and an unreachable target holds the arm with a warning instead of ending the
+        episode (the operator jogs elsewhere)."""
         try:
-            return self.step(action)
+            return self._step(action, jog=True)
         except UnreachableTargetError as exc:
             self._end_stream()
             self.warning = f"target out of reach, arm held: {exc}"

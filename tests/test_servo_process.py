@@ -76,7 +76,9 @@ def test_the_stream_keeps_time_in_its_own_process_while_the_app_hogs_its_interpr
         robot.hold()
         stats = robot.stats()
     assert stats.watchdog_trips == 0 and not stats.faults
-    assert stats.cycles > 500 and stats.target_latency.n == 3  # streamed throughout, each target taken up
+    # Streamed throughout (controller cycles spanned: a loaded machine's servo process misses some
+    # packages, and the trajectory no longer needs a package per period), each target taken up.
+    assert stats.cycles + stats.missed > 500 and stats.target_latency.n == 3
 
 
 def test_the_drivers_errors_come_back_as_the_same_classes(mock: MockURController) -> None:
@@ -347,3 +349,96 @@ def test_the_stop_key_stops_the_arm_at_once_while_the_loop_is_busy(mock: MockURC
         assert rest_since - t_halt < 0.3
     finally:
         rig.close()
+
+
+def _trajectory_time(config: StreamerConfig, start: np.ndarray, goal: np.ndarray) -> float:
+    """How long the stream's Ruckig trajectory from rest at `start` to `goal` takes (control time)."""
+    s = MotionStreamer(config, start)
+    s.set_target(goal)
+    n = 0
+    while not s.finished:
+        s.step()
+        n += 1
+    return n * config.period
+
+
+def test_a_starved_servo_process_keeps_the_trajectory_on_the_controllers_clock(mock: MockURController) -> None:
+    """The servo process descheduled most of the time (SIGSTOP 6 ms of every 8 ms, as on a loaded
+    machine) misses most state packages. The trajectory to a target must still run on the
+    controller's clock: the state the app reads reaches the target (1 mm) within the trajectory's
+    own duration plus 150 ms. Before, each package it did serve advanced the trajectory by only one
+    period, so the arm ran at a fraction of the planned speed and each 10 Hz step executed only part
+    of its action (the recorded demo's state lagged its actions)."""
+    import threading
+
+    robot = ProcessRobot(ServoProcessConfig(robot=UR5eConfig.for_ports(
+        mock.ports, power_on=True, program=ProgramConfig(watchdog=1.0))))
+    try:
+        start = robot.state().tcp
+        config = StreamerConfig(period=robot.period)
+        goal = start[:3, 3] + np.array([0.02, 0.0, 0.01])
+        travel = _trajectory_time(config, start, goal)
+        assert 0.2 < travel < 1.0, travel
+        done = threading.Event()
+
+        def starve() -> None:
+            while not done.is_set():
+                os.kill(robot.pid, signal.SIGSTOP)
+                time.sleep(0.006)
+                os.kill(robot.pid, signal.SIGCONT)
+                time.sleep(0.002)
+
+        with robot.servo_stream(MotionStreamer(config, start)) as stream:
+            stream.wait_cycles(10)
+            robot.reset_stats()
+            starver = threading.Thread(target=starve, daemon=True)
+            starver.start()
+            try:
+                t0 = robot.state().t
+                stream.set_target(goal)
+                state = stream.wait_cycles(round((travel + 0.15) / robot.period))
+            finally:
+                done.set()
+                starver.join(2.0)
+                os.kill(robot.pid, signal.SIGCONT)
+            reached = state.tcp[:3, 3]
+            elapsed = state.t - t0
+        robot.hold()
+        stats = robot.stats()
+    finally:
+        robot.close()
+    assert stats.missed > stats.cycles, (stats.missed, stats.cycles)  # it really was starved
+    assert stats.watchdog_trips == 0 and not stats.faults
+    # The first state at or after travel + 150 ms (a loaded machine publishes it a little later; a
+    # stream at the starved rate would have covered a fifth of the way even by travel + 500 ms).
+    assert elapsed < travel + 0.5, (elapsed, travel)
+    assert np.linalg.norm(reached - goal) < 1e-3, (reached - start[:3, 3], goal - start[:3, 3], travel)
+
+
+@pytest.mark.parametrize("servo", ["process", "thread"])
+def test_jogs_pressed_across_steps_are_carried_out_in_full(mock: MockURController, servo: str) -> None:
+    """Two presses of +x and one of +z, landing in three consecutive 10 Hz steps (a loaded TUI
+    hands key presses to the loop late): the TCP ends 2 cm along x and 1 cm up, as the recorded
+    actions sum. At a real arm's stream limits 1 cm takes about 0.3 s, three steps; applied to the
+    measured TCP, each later action (zeros included) retargeted the stream to where the arm had got
+    so far and cut the rest of the earlier jogs off (about 1 cm instead of 2 in x)."""
+    from sgdapp.app.hardware import Rig
+    from sgdapp.app.rig_env import RigEnv
+    from sgdapp.drivers.ur5e.robot import UR5eRobot
+
+    # The motion is under test, not the watchdog: allow this loaded test process's servo thread 1 s.
+    cfg = UR5eConfig.for_ports(mock.ports, power_on=True, program=ProgramConfig(watchdog=1.0))
+    robot = ProcessRobot(ServoProcessConfig(robot=cfg)) if servo == "process" else UR5eRobot(cfg)
+    rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
+    env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())
+    env.observe = lambda: None  # type: ignore[method-assign]  # no camera here: only the motion matters
+    try:
+        start = robot.state().tcp[:3, 3].copy()
+        presses = [(0.01, 0.0), (0.01, 0.0), (0.0, 0.01)] + [(0.0, 0.0)] * 7  # 1 s in all
+        for dx, dz in presses:
+            env.teleop_step(Action(np.array([dx, 0.0, dz]), 0.0))
+        moved = robot.state().tcp[:3, 3] - start
+        env.end_episode()
+    finally:
+        rig.close()
+    np.testing.assert_allclose(moved, [0.02, 0.0, 0.01], atol=1e-3)

@@ -42,6 +42,7 @@ from sgdapp.drivers.ur5e.state_ring import LoopMode, StateRing
 log = logging.getLogger(__name__)
 
 _DEFERRED = object()  # a call answered later (a joint move replies when it ends)
+_REST_QD = 1e-3  # rad/s: a joint move has ended when no joint is faster than this
 
 
 def main(config: ipc.ServoProcessConfig, conn: Any, buffer: Any, parent_pid: int) -> None:
@@ -70,7 +71,8 @@ def main(config: ipc.ServoProcessConfig, conn: Any, buffer: Any, parent_pid: int
 
 
 class _JointMove:
-    """A Ruckig trajectory over the six joints from the measured joints, one servo per cycle."""
+    """A Ruckig trajectory over the six joints from the measured joints, one servo per cycle, on the
+    controller's clock (as the Cartesian stream: see `ServoChild._periods`)."""
 
     def __init__(self, call_id: int, q_now: np.ndarray, q_goal: np.ndarray, limits: tuple[float, float, float],
                  timeout: float, period: float) -> None:
@@ -84,19 +86,23 @@ class _JointMove:
         self.inp.max_velocity, self.inp.max_acceleration, self.inp.max_jerk = [v] * 6, [a] * 6, [j] * 6
         self.timeout = timeout
         self.cycles_left = max(1, int(timeout / period))
+        self.settle_cycles = max(1, round(0.05 / period))  # after the end, until the arm is at rest
         self.finished = False
 
-    def next(self) -> np.ndarray:
-        result = self.otg.update(self.inp, self.out)
-        if result not in (Result.Working, Result.Finished):
-            raise RobotError(f"Ruckig failed on the joint move: {result}")
-        q = np.array(self.out.new_position)
-        self.out.pass_to_input(self.inp)
-        self.finished = result == Result.Finished
-        self.cycles_left -= 1
+    def next(self, cycles: int = 1) -> np.ndarray:
+        """The trajectory `cycles` control periods on (the controller's clock; fewer if it ends)."""
+        for _ in range(max(1, cycles)):
+            result = self.otg.update(self.inp, self.out)
+            if result not in (Result.Working, Result.Finished):
+                raise RobotError(f"Ruckig failed on the joint move: {result}")
+            self.out.pass_to_input(self.inp)
+            self.finished = result == Result.Finished
+            self.cycles_left -= 1
+            if self.finished:
+                break
         if not self.finished and self.cycles_left <= 0:
             raise RobotError(f"the joint move did not finish within {self.timeout:.0f} s")
-        return q
+        return np.array(self.out.new_position)
 
 
 class ServoChild:
@@ -117,6 +123,10 @@ class ServoChild:
         self._pending: list[float] = []  # send times of targets no servo write has served yet
         self.stats = LoopStats(self.period)
         self._last_ts: float | None = None  # controller time of the previous package while streaming
+        # The stream's trajectory runs on the controller's clock: controller time of the package the
+        # last servo write answered, and the most periods one write catches up on after missed ones.
+        self._write_ts: float | None = None
+        self._catch_up = max(1, round(config.catch_up / self.period))
         self._last_write: float | None = None
         self._last_received = self._last_react = 0.0  # of the last package answered while streaming
         self._last_packet = time.monotonic()
@@ -217,22 +227,48 @@ class ServoChild:
             if self._sent_seq[i] == echo:
                 stats.echo_latency.add(st.received - self._sent_t[i])
 
+    def _periods(self, st: ControllerState) -> int:
+        """Control periods since the last servo write, by the controller's clock (1 when this loop
+        saw every package; more after missed ones, at most `catch_up`'s worth).
+
+        The trajectory is advanced by that many periods, not by one per package served: a servo
+        process descheduled for a few packages (a loaded machine) would otherwise run the planned
+        motion slower than planned, while the app waits in controller time, so each 10 Hz step
+        would execute only part of its action and the next step's target, applied to the measured
+        pose, would cut the rest off. A longer gap is not caught up on in one jump (the servo
+        target would leap ahead of the arm); the trajectory slows by the excess instead."""
+        last, self._write_ts = self._write_ts, st.timestamp
+        if last is None:
+            return 1
+        return min(max(1, round((st.timestamp - last) / self.period)), self._catch_up)
+
     def _command(self, st: ControllerState) -> None:
         """This cycle's servo target, written at once."""
         if self.mode == LoopMode.CARTESIAN:
             assert self.streamer is not None
+            n = self._periods(st)
+            for _ in range(n - 1):
+                self.streamer.step()
             self.robot.servo_tcp(self.streamer.step())
             self._wrote(st)
         elif self.mode == LoopMode.JOINT_MOVE:
             jm = self.joint
             assert jm is not None
-            if jm.finished:  # the last target was written a cycle ago: hold there, answer the call
+            if jm.finished:
+                # The last target was written a cycle ago. A write that caught up on missed packages
+                # may have ended the move with a jump, so the arm is still arriving: keep servoing
+                # the last target until it is at rest (or 50 ms), then hold there and answer.
+                if np.abs(st.actual_qd).max() > _REST_QD and jm.settle_cycles > 0:
+                    jm.settle_cycles -= 1
+                    self.robot.servo_joints(np.array(jm.out.new_position))
+                    self._wrote(st)
+                    return
                 self.joint = None
                 self.robot.hold()
                 self.mode = LoopMode.IDLE
                 self._reply(jm.call_id, True, None)
                 return
-            self.robot.servo_joints(jm.next())
+            self.robot.servo_joints(jm.next(self._periods(st)))
             self._wrote(st)
 
     def _wrote(self, st: ControllerState) -> None:
@@ -284,6 +320,7 @@ class ServoChild:
         self._pending.clear()
         self._last_ts = None
         self._last_write = None
+        self._write_ts = None
 
     def _abandon(self, why: str) -> None:
         """The app is gone or asked us to go: stop the arm, end the program, leave."""

@@ -48,6 +48,7 @@ class ServoProcessConfig:
     robot: UR5eConfig = field(default_factory=UR5eConfig)
     priority: PriorityRequest = field(default_factory=PriorityRequest)
     spin: float = 0.0  # s busy-waiting before each expected state package (0: block until it comes)
+    catch_up: float = 0.02  # s of missed packages the Cartesian trajectory catches up on in one write
     ready_timeout: float = 30.0  # s for the process to start, connect and start the program
     cycle_timeout: float = 1.0  # s without a published cycle before a wait gives up and stops the arm
     freeze_gc: bool = True  # keep the set-up's objects out of the garbage collector's passes
