@@ -257,7 +257,7 @@ class ServoChild:
             if jm.finished:
                 # The last target was written a cycle ago. A write that caught up on missed packages
                 # may have ended the move with a jump, so the arm is still arriving: keep servoing
-                # the last target until it is at rest (or 50 ms), then hold there and answer.
+                # the last target until it is at rest (at most 50 ms of cycles), then hold and answer.
                 if np.abs(st.actual_qd).max() > _REST_QD and jm.settle_cycles > 0:
                     jm.settle_cycles -= 1
                     self.robot.servo_joints(np.array(jm.out.new_position))
