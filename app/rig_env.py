@@ -1,10 +1,12 @@
 """`RigEnv`: a rig (the real arm or the stand-in's) as an `Env`, for deploying, recording and jogging.
 
-Every action goes the one way an action becomes motion (`drivers.motion.step_goal`): on the
-stand-in synchronously through `drivers.motion.stream_chunk` (its time advances only when it is
-stepped, so it stays deterministic); on a real arm through a `drivers.servo_loop.ServoLoop`
-that servos every control cycle from the episode's first step to its end, so the 500 Hz stream
-never waits for the 10 Hz loop (a UR controller halts the arm after 100 ms without a target).
+Every action goes the one way an action becomes motion (`drivers.motion.step_goal`: the delta on
+the measured TCP; an operator's jog through `teleop_step` adds to the stream's target instead): on
+the stand-in synchronously through `drivers.motion.stream_chunk` (its time advances only when it is
+stepped, so it stays deterministic); on a real arm through a servo stream that servos every
+control cycle from the episode's first step to its end, so the 500 Hz stream never waits for the
+10 Hz loop (a UR controller halts the arm after 100 ms without a target): the UR5e's servo process
+(`drivers.ur5e.servo_process`) by default, or a `drivers.servo_loop.ServoLoop` thread.
 
 The robot is reached only through `HaltableRobot`: once `halt()` is called (any thread), the next
 servo command stops the arm instead, so the stop key halts it within one control cycle whatever
@@ -27,8 +29,16 @@ from sgdapp.drivers.interfaces import (
     RobotState,
     UnreachableTargetError,
 )
-from sgdapp.drivers.motion import MotionStreamer, StreamerConfig, WorkspaceBox, stream_chunk, stream_joint_move
-from sgdapp.drivers.servo_loop import ServoLoop
+from sgdapp.drivers.loop_stats import LoopStats
+from sgdapp.drivers.motion import (
+    MotionStreamer,
+    StreamerConfig,
+    WorkspaceBox,
+    actions_to_targets,
+    stream_chunk,
+    stream_joint_move,
+)
+from sgdapp.drivers.servo_loop import ServoStream, StreamingRobot, open_servo_stream
 from sgdapp.sim.workspace import sim_streamer_config
 
 log = logging.getLogger(__name__)
@@ -51,17 +61,19 @@ class HaltableRobot:
         self.cycles_after_halt = 0
         self.gripper_sent: float | None = None
 
-    def _gate(self) -> None:
+    def gate(self) -> None:
+        """Once halted: stop the arm and raise HaltedError (a stream in a servo process calls this
+        while the loop waits for cycles)."""
         if self.halted.is_set():
             self.robot.stop()
             raise HaltedError("stopped by the operator (stop key)")
 
     def servo_tcp(self, tcp: np.ndarray) -> None:
-        self._gate()
+        self.gate()
         self.robot.servo_tcp(tcp)
 
     def servo_joints(self, q: np.ndarray) -> None:
-        self._gate()
+        self.gate()
         self.robot.servo_joints(q)
 
     def sync(self) -> RobotState:
@@ -98,7 +110,7 @@ class RigEnv:
     """The `Env` of a rig at `control_hz`, plus what the recorder needs between episodes
     (jogging with `idle`, `pause`, `go_home`, `set_gripper`).
 
-    `servo_thread` (default: on for a real arm) streams from a `ServoLoop` owned by the env from
+    `servo_thread` (default: on for a real arm) streams from a servo stream owned by the env from
     the first step after `reset` until `end_episode`, `pause` or a halt. With `dry_run` a step
     observes but moves nothing.
     """
@@ -122,7 +134,9 @@ class RigEnv:
         self.last_target: np.ndarray | None = None
         """The TCP target (4x4, base frame) the last `step` executed; None when it moved nothing."""
         self.warning = ""
-        self._loop: ServoLoop | None = None
+        self._loop: ServoStream | None = None
+        self.loop_stats: LoopStats | None = None
+        """Set to a LoopStats to measure a servo thread's timing (benchmarks; a servo process keeps its own)."""
         if rig.kind == "sim" and rig.env is not None and rig.env.seed is None:
             reset_scene(rig.env, 0)  # a fresh MuJoCo model is not at home until its first reset
             self.streamer.reset(rig.robot.state().tcp)
@@ -149,10 +163,13 @@ class RigEnv:
 
     def step(self, action: Action) -> Observation:
         """One control step. A halt ends it early with the arm stopped (then `done` is true)."""
+        return self._step(action, jog=False)
+
+    def _step(self, action: Action, jog: bool) -> Observation:
         self.last_target = None
         if not self.dry_run and not self.halted.is_set():
             try:
-                self._move(action)
+                self._move(action, jog)
                 self.last_target = self.streamer.target_pose()
             except HaltedError:  # the operator's stop, not a fault: the arm is stopped, the episode over
                 self._end_stream()
@@ -176,14 +193,28 @@ class RigEnv:
         self.streamer.reset(self.rig.robot.state().tcp)
 
     # -- motion ----------------------------------------------------------------------------------
-    def _move(self, action: Action) -> None:
+    def _move(self, action: Action, jog: bool = False) -> None:
+        """One step's motion. A policy's or expert's delta applies to the measured TCP (`step_goal`);
+        an operator's jog (`jog`) to the stream's own target, so that every press is carried out in
+        full: at a real arm's stream limits a 1 cm jog takes about 0.3 s, several 10 Hz steps, and
+        applied to the measured TCP each later step (a zero action too) would retarget the stream
+        to where the arm had got so far and cut the rest of the jog off."""
         step_s = 1.0 / self.control_hz
         if not self.servo_thread:
-            stream_chunk(self.robot, self.streamer, [action], step_duration=step_s)
+            stream_chunk(self.robot, self.streamer, [action], step_duration=step_s,
+                         relative_to="target" if jog else "measured")
             return
         if self._loop is None:
-            self._loop = ServoLoop(self.robot, self.streamer).__enter__()
-        self._loop.execute(action, step_s)
+            self._loop = open_servo_stream(self.robot, self.streamer, inner=self.rig.robot, gate=self.robot.gate,
+                                           stats=self.loop_stats)
+        if not jog:
+            self._loop.execute(action, step_s)
+            return
+        target = self.streamer.target
+        goal = actions_to_targets(target[:3], [action], self.streamer.config, target[3])[0]
+        self._loop.set_target(goal[:3], goal[3])
+        self.robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
+        self._loop.wait_cycles(max(1, round(step_s / self.streamer.config.period)))
 
     def _end_stream(self) -> None:
         """End the servo thread, if one runs (the arm keeps its last target until told otherwise)."""
@@ -201,7 +232,11 @@ class RigEnv:
         return self.robot.cycles_after_halt
 
     def halt(self) -> None:
+        """The stop key (any thread). A servo thread sees it at its next cycle; a servo process is
+        told at once, since the 10 Hz loop may be busy (inference) for a while before it looks."""
         self.halted.set()
+        if self._loop is not None and isinstance(self.rig.robot, StreamingRobot):
+            self.rig.robot.stop()
 
     def clear_halt(self) -> None:
         self.halted.clear()
@@ -229,10 +264,11 @@ class RigEnv:
             self.streamer.reset(self.rig.robot.state().tcp)
 
     def teleop_step(self, action: Action) -> Observation:
-        """`step` for an operator: an unreachable target holds the arm with a warning instead of
-        ending the episode (the operator jogs elsewhere)."""
+        """`step` for an operator: the jog adds to the stream's target (not to the measured TCP; see
+        `_move`), and an unreachable target holds the arm with a warning instead of ending the
+        episode (the operator jogs elsewhere)."""
         try:
-            return self.step(action)
+            return self._step(action, jog=True)
         except UnreachableTargetError as exc:
             self._end_stream()
             self.warning = f"target out of reach, arm held: {exc}"
