@@ -30,4 +30,5 @@ exec ../../../.venv/bin/python ../../eval_table.py \
   "6000 training steps: push on fresh scenes (evaluation seed 30 + training seed)=push6k_s0_fresh30.json" \
   "6000 training steps: push on fresh scenes (evaluation seed 30 + training seed)=push6k_s1_fresh31.json" \
   "6000 training steps: push on fresh scenes (evaluation seed 30 + training seed)=push6k_s2_fresh32.json" \
+  "6000 training steps: shelf-place at k 6=shelf6k_s0_s0_k6.json" \
   --out ../skill.md
