@@ -35,6 +35,16 @@ ROBOT_MODE_RUNNING, ROBOT_MODE_IDLE, ROBOT_MODE_POWER_OFF = 7, 5, 3
 RUNTIME_PLAYING = 2
 
 
+def command_gripper(gripper: RobotiqGripper | None, position: float, speed: float, force: float) -> None:
+    """The one gripper command of both UR5e drivers (in-process and servo process): refused when
+    there is no gripper or a value is not finite, so a NaN action never reaches the hand."""
+    if gripper is None:
+        raise RobotError("no gripper configured (use_gripper=False)")
+    if not all(np.isfinite(v) for v in (position, speed, force)):
+        raise RobotError("gripper command is not finite")
+    gripper.move(position, speed, force)
+
+
 def robot_state(t: float, q: np.ndarray, qd: np.ndarray, tcp_pose: np.ndarray, gripper: float,
                 finger_stroke: float) -> RobotState:
     """A `RobotState` from controller fields (TCP as x, y, z, axis-angle) and the gripper opening;
@@ -425,11 +435,7 @@ class UR5eRobot:
     # -- gripper -------------------------------------------------------------------------------
 
     def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
-        if self.gripper is None:
-            raise RobotError("no gripper configured (use_gripper=False)")
-        if not all(np.isfinite(v) for v in (position, speed, force)):
-            raise RobotError("gripper command is not finite")
-        self.gripper.move(position, speed, force)
+        command_gripper(self.gripper, position, speed, force)
 
     # -- recovery ------------------------------------------------------------------------------
 

@@ -33,7 +33,7 @@ from sgdapp.drivers.servo_loop import ServoLoopError
 from sgdapp.drivers.ur5e import servo_child, state_ring
 from sgdapp.drivers.ur5e import servo_ipc as ipc
 from sgdapp.drivers.ur5e.dashboard import DashboardClient, DashboardConfig
-from sgdapp.drivers.ur5e.robot import robot_state
+from sgdapp.drivers.ur5e.robot import command_gripper, robot_state
 from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
 from sgdapp.drivers.ur5e.state_ring import RingRecord, StateRing
 from sgdapp.drivers.ur5e.urscript import ProgramState
@@ -341,11 +341,7 @@ class ProcessRobot:
         return self.state()
 
     def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
-        if self.gripper is None:
-            raise RobotError("no gripper configured (use_gripper=False)")
-        if not all(np.isfinite(v) for v in (position, speed, force)):
-            raise RobotError("gripper command is not finite")
-        self.gripper.move(position, speed, force)
+        command_gripper(self.gripper, position, speed, force)
 
     # -- recovery ------------------------------------------------------------------------------
     def recover_protective_stop(self, timeout: float = 10.0) -> None:
