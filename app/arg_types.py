@@ -96,3 +96,10 @@ def add_policy_view_flags(p: argparse.ArgumentParser, when: str = "") -> None:
     p.add_argument("--log-policy-cloud", action=argparse.BooleanOptionalAction, default=True,
                    help="with the policy view: also its SGP clouds, the bulk of its cost (about 30%% of a rollout "
                         "log at 320x240 and 1024 points; the chunks and targets alone about 2%%)")
+
+
+def add_inference_overrides(p: argparse.ArgumentParser) -> None:
+    """`--set FIELD=VALUE` for the fields a checkpoint may change after training (checked on load)."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change how the trained network is used: n_action_steps=N (actions executed per "
+                        "chunk before the policy is asked again) or diffusion.inference_steps=N (DDIM steps)")

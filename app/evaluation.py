@@ -97,6 +97,9 @@ class EvalReport:
     errors: int = 0
     """Episodes that ended on an error (a fault or an exception), not on the task's own outcome:
     such a run measured the software, not the policy, and the command exits non-zero on it."""
+    policy_use: dict[str, int] = field(default_factory=dict)
+    """The checkpoint's use as scored (`n_action_steps`, `inference_steps`), after any `--set`:
+    two reports of one checkpoint can differ in it."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -169,7 +172,8 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
                       max_steps=settings.loop.max_steps if settings.loop.max_steps is not None else env.max_steps,
                       gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint,
                       failures=count_failures([r.failure for r in reports]),
-                      errors=sum(r.error is not None for r in reports))
+                      errors=sum(r.error is not None for r in reports),
+                      policy_use=dict(getattr(policy, "use", None) or {}))
 
 
 def standin_env(settings: EvalSettings) -> SimEnv:

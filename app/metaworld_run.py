@@ -14,7 +14,7 @@ experts use graded grab efforts (push closes to 0.6).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,9 +106,10 @@ def view_name(cfg: MetaWorldConfig) -> str:
 
 def evaluate(checkpoint: str | Path | None, task: str, episodes: int = 20, seed: int = 0,
              config: MetaWorldConfig | None = None, demo_seeds: list[int] | None = None,
-             log: Callable[[str], None] = print) -> EvalReport:
+             log: Callable[[str], None] = print, overrides: Sequence[str] = ()) -> EvalReport:
     """Success rate of a checkpoint (None: the scripted expert) over `episodes` evaluation seeds,
-    through the one closed loop (`app.evaluation.evaluate`), with a Wilson 95% interval."""
+    through the one closed loop (`app.evaluation.evaluate`), with a Wilson 95% interval.
+    `overrides` change how the checkpoint is used (`sgdapp eval --set`)."""
     cfg = config or MetaWorldConfig()
     settings = EvalSettings(task=task, episodes=episodes, seed=seed, region_scale=cfg.region_scale,
                             camera_offset=cfg.camera_offset, width=cfg.width, height=cfg.height,
@@ -117,7 +118,7 @@ def evaluate(checkpoint: str | Path | None, task: str, episodes: int = 20, seed:
         check_disjoint(demo_seeds, eval_seeds(seed, episodes))
     policy: ChunkPolicy | None = None
     if checkpoint is not None:  # loaded before the env exists, so a bad checkpoint leaves nothing open
-        policy = load_policy(str(checkpoint), seed=seed, threads=1)
+        policy = load_policy(str(checkpoint), seed=seed, threads=1, overrides=overrides)
     env = MetaWorldEnv(task, cfg)
 
     def progress(rep: EpisodeReport) -> None:

@@ -103,6 +103,12 @@ class PolicyAdapter:
         return [Action(row[:3].copy(), float(row[3]), float(row[4]) if len(row) > 4 else 0.0, "policy")
                 for row in chunk]
 
+    @property
+    def use(self) -> dict[str, int]:
+        """How the network is being used (what `--set` may change after training), for reports."""
+        cfg = self.policy.cfg
+        return {"n_action_steps": int(cfg.n_action_steps), "inference_steps": int(cfg.diffusion.inference_steps)}
+
     def last_view(self) -> PolicyView | None:
         """The newest cloud and the full horizon of the last `act`, as the policy kept them
         (nothing is built again)."""

@@ -2,7 +2,7 @@
 
     .venv-mw/bin/python benchmarks/metaworld_tables.py [--experiments main,region,camera]
         [--tasks push,pick-place,coffee-pull] [--presets sgd,dp3,dp3-crop] [--seeds 0] [--episodes 20]
-        [--steps 1500] [--batch 64] [--train-args '--lr 5e-4 --points 256 --threads 1'] [--report-only]
+        [--steps 6000] [--batch 64] [--train-args '--lr 5e-4 --points 256 --threads 1'] [--report-only]
 
 Set up the environment first: `bash scripts/setup_metaworld.sh` (MetaWorld pins mujoco 3.3.0,
 so it lives in `.venv-mw`). Each cell (task, preset, training seed, setting) runs through the
@@ -195,7 +195,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
     _run([*sgdapp(), "metaworld", "eval", *who, "--task", cell.task, "--episodes", str(episodes),
           "--region-scale", str(cell.region_scale), f"--camera-offset={offset}", "--seed", str(cell.seed),
           "--demos", str(WORK / "data" / data_name(cell.task, cell.view)), "--view", cell.view or "corner2",
-          "--out", str(out)],
+          *(a for v in budget.eval_set for a in ("--set", v)), "--out", str(out)],
          WORK / "logs" / f"eval_{cell.key.replace('/', '_')}.log")
     report = json.loads(out.read_text())
     variant = {}
@@ -206,7 +206,8 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
               "checkpoint": str(ckpt) if ckpt else report["checkpoint"], **variant, **policy_recipe(ckpt),
               "machine": machine(),
               **{k: report[k] for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high",
-                                        "seeds", "max_steps", "wall_s")}}
+                                        "seeds", "max_steps", "wall_s")},
+              "failures": report.get("failures", {}), "policy_use": report.get("policy_use", {})}
     write_json_atomic(path, result)
     return result
 
@@ -358,7 +359,7 @@ def main() -> None:
     ap.add_argument("--tasks", default="push,pick-place,coffee-pull")
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--train-args", default="--lr 5e-4 --points 256 --threads 1",
                     help="extra sgdapp train flags (default %(default)r)")
@@ -367,13 +368,16 @@ def main() -> None:
                     help="run only these presets' (or variants') cells (default %(default)s)")
     ap.add_argument("--view", choices=("corner2", "near"), default="corner2",
                     help="camera set-up for demos and rollouts (`sgdapp metaworld record --view`)")
+    ap.add_argument("--eval-set", default="",
+                    help="how the checkpoints are used when scored: sgdapp metaworld eval --set values")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
     if not args.report_only:
         cells = plan(args.experiments.split(","), args.tasks.split(","), [int(s) for s in args.seeds.split(",")],
                      [float(k) for k in args.region_scales.split(",")], args.view)
         cells = [c for c in cells if c.preset in args.presets.split(",")]
-        budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()))
+        budget = Budget(steps=args.steps, batch=args.batch, train_args=tuple(args.train_args.split()),
+                        eval_set=tuple(args.eval_set.split()))
         todo = [c for c in cells if not c.path(budget, CELLS).exists()]
         print(f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run "
               f"(budget {budget.tag})", flush=True)

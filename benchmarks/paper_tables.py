@@ -141,6 +141,11 @@ class Budget:
     batch: int
     demos: int = DEFAULT_DEMOS
     train_args: tuple[str, ...] = ()  # extra `sgdapp train` flags, e.g. ("--lr", "5e-4")
+    eval_set: tuple[str, ...] = ()
+    """`sgdapp eval --set` values (n_action_steps=1, ...): how the checkpoints are used. Not in the
+    tag, since training never reads them (tests/test_train.py): a checkpoint trained before a
+    deploy-time default changed is scored at the new one with them. Cells scored another way
+    are archived, not mixed: each cell keeps the use it was scored at (`policy_use`)."""
 
     @property
     def tag(self) -> str:
@@ -325,6 +330,8 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
         name += f"_masks-{cell.masks}"
     if not cell.calibrated:
         name += "_uncalibrated"
+    if budget.eval_set:
+        name += "_set-" + "_".join(v.replace("=", "-") for v in budget.eval_set)
     out = WORK / "eval" / ckpt.name / f"{name}.json"
     with _locked(WORK / "locks" / f"eval_{ckpt.name}_{name}.lock"):
         if not out.exists():
@@ -346,6 +353,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
                     "--masks",
                     cell.masks,
                     *(() if cell.calibrated else ("--uncalibrated",)),
+                    *(a for v in budget.eval_set for a in ("--set", v)),
                     "--out",
                     str(out),
                     "--json",
@@ -371,6 +379,7 @@ def run_cell(cell: Cell, budget: Budget, episodes: int) -> dict:
             for k in ("task", "episodes", "successes", "success_rate", "ci95_low", "ci95_high", "seeds", "wall_s")
         },
         "failures": report.get("failures", {}),  # why the failed episodes failed (app.failures)
+        "policy_use": report.get("policy_use", {}),  # as scored, after any --eval-set
     }
     write_json_atomic(path, result)
     return result
@@ -392,7 +401,8 @@ def aggregate(results: list[dict]) -> dict:
     table's keys are "experiment, budget tag"."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
-        c, tag = r["cell"], Budget(**{**r["budget"], "train_args": tuple(r["budget"]["train_args"])}).tag
+        c, tag = r["cell"], Budget(**{**r["budget"], "train_args": tuple(r["budget"]["train_args"]),
+                                       "eval_set": tuple(r["budget"].get("eval_set", ()))}).tag
         groups.setdefault((c["experiment"], tag, c["task"], c["preset"], c["setting"]), []).append(r)
     table: dict[str, list[dict]] = {}
     for (exp, tag, task, preset, setting), rs in sorted(groups.items()):
@@ -598,6 +608,8 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=DEFAULT_DEMOS, help="expert demos per task (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--train-args", default="", help="extra sgdapp train flags, e.g. '--lr 5e-4 --points 256'")
+    ap.add_argument("--eval-set", default="",
+                    help="how the checkpoints are used when scored: sgdapp eval --set values, e.g. 'n_action_steps=1'")
     ap.add_argument("--region-scales", default="1,2,4,6")
     ap.add_argument("--presets", default=None, help="only cells of these presets, e.g. 'no-aug,sgd'")
     ap.add_argument("--ray", default=None, metavar="ADDRESS",
@@ -617,7 +629,8 @@ def main() -> None:
         )
         if args.presets:
             cells = [c for c in cells if c.preset in args.presets.split(",")]
-        budget = Budget(steps=args.steps, batch=args.batch, demos=args.demos, train_args=tuple(args.train_args.split()))
+        budget = Budget(steps=args.steps, batch=args.batch, demos=args.demos, train_args=tuple(args.train_args.split()),
+                        eval_set=tuple(args.eval_set.split()))
         todo = [c for c in cells if not c.path(budget).exists()]
         print(
             f"{len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run (budget {budget.tag})",

@@ -148,10 +148,19 @@ class PolicyConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     n_obs_steps: int = 2
     horizon: int = 4
-    n_action_steps: int = 3
-    """Actions of a chunk to execute. The horizon starts at the current observation (not at
-    the oldest one, as in DP3's code), so any n_action_steps <= horizon can be executed; 3 of
-    4 matches what the paper's code really executed."""
+    n_action_steps: int = 1
+    """Actions of a chunk to execute before the policy is asked again. The horizon starts at the
+    current observation (not at the oldest one, as in DP3's code), so any n_action_steps <=
+    horizon can be executed. 1 (replan every 10 Hz step) rather than the paper code's 3 of 4: on
+    the diagnostic scenes it lifted push at k = 6 from 94/150 to 125/150 over three training
+    seeds and sweep-into from 36/50 to 49/50 (docs/results.md, "Replanning every step"). Training
+    never reads it; a checkpoint keeps the value it was trained with, `--set` changes it."""
+    action_ensemble: str = "off"
+    """With n_action_steps = 1, how the action executed now is taken from the chunks that predicted
+    it: `off`, the newest chunk's first action; `gripper`, the newest chunk's motion with the
+    gripper command averaged over every chunk of the last `horizon` calls that predicted this step
+    (a close needs their agreement); `all`, every column averaged (ACT's temporal ensemble with
+    equal weights). A deploy-time choice, like n_action_steps: training never reads it."""
     use_delta_yaw: bool = False
     """Append delta yaw as a fifth action column: [dx, dy, dz, gripper, dyaw]."""
     history_frame: HistoryFrame = "current"
@@ -177,6 +186,10 @@ class PolicyConfig:
         self.augment.validate()
         _check(self.n_obs_steps >= 1, "n_obs_steps >= 1")
         _check(1 <= self.n_action_steps <= self.horizon, "1 <= n_action_steps <= horizon")
+        _check(self.action_ensemble in ("off", "gripper", "all"),
+               f"action_ensemble is off, gripper or all, not {self.action_ensemble!r}")
+        _check(self.action_ensemble == "off" or self.n_action_steps == 1,
+               "an action ensemble averages the chunks of consecutive steps: it needs n_action_steps = 1")
         _check(self.h_dim == 9, "h is 9 numbers: TCP xyz and two fingertip xyz")
         _check(self.history_frame in ("own", "current"), f"unknown history_frame {self.history_frame!r}")
         levels = len(self.model.down_dims) - 1

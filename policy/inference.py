@@ -7,6 +7,7 @@ non-finite prediction) raises a PolicyError and no action is returned.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -28,7 +29,7 @@ Treated as immutable: an observation passed again (the same object, as the older
 history is) reuses the cloud built for it at the previous call."""
 
 
-INFERENCE_FIELDS = ("n_action_steps", "diffusion.inference_steps")
+INFERENCE_FIELDS = ("n_action_steps", "action_ensemble", "diffusion.inference_steps")
 """Config fields that only change how a trained network is used, not what it learned."""
 
 
@@ -92,6 +93,8 @@ class Policy:
         self.last_horizon: np.ndarray | None = None
         """The whole horizon of the last `predict` (H, action_dim), base frame; `act` returns
         only its first n_action_steps, a viewer wants all of it."""
+        self._recent: deque[np.ndarray] = deque(maxlen=self.cfg.horizon)
+        """The horizons of the last calls, newest last (for `action_ensemble`)."""
 
     def clouds(self, history: Sequence[Observation]) -> list[Cloud]:
         """SGP clouds of the last n_obs observations, the oldest repeated to pad a short history."""
@@ -142,5 +145,25 @@ class Policy:
         return act
 
     def act(self, history: Sequence[Observation]) -> np.ndarray:
-        """The actions to execute now: the first n_action_steps of the horizon, (n, action_dim)."""
-        return self.predict(history)[: self.cfg.n_action_steps]
+        """The actions to execute now: the first n_action_steps of the horizon, (n, action_dim),
+        or with `action_ensemble` the one action the recent chunks agree on for this step."""
+        horizon = self.predict(history)
+        if self.cfg.action_ensemble == "off":
+            return horizon[: self.cfg.n_action_steps]
+        self._recent.append(horizon)
+        return ensemble_action(list(self._recent), self.cfg.action_ensemble)[None]
+
+
+def ensemble_action(horizons: Sequence[np.ndarray], mode: str) -> np.ndarray:
+    """The action for the current step from the horizons of consecutive calls (oldest first, one
+    call per step): the call made `age` steps ago predicted this step at its row `age`."""
+    newest = horizons[-1]
+    rows = np.stack([h[len(horizons) - 1 - i] for i, h in enumerate(horizons)])
+    out = newest[0].copy()
+    if mode == "all":
+        out = rows.mean(axis=0)
+    elif mode == "gripper":
+        out[3] = rows[:, 3].mean()
+    else:
+        raise PolicyError(f"unknown action_ensemble {mode!r}")
+    return out

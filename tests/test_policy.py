@@ -364,6 +364,36 @@ def test_the_last_call_shows_its_clouds_and_whole_horizon_without_rebuilding(tra
     np.testing.assert_allclose(view.horizon[0, :3], actions[0].delta_xyz)
 
 
+def test_action_ensemble_averages_what_consecutive_chunks_predicted_for_this_step():
+    from sgdapp.policy.inference import ensemble_action
+
+    old = np.array([[0.0, 0, 0, 0.0], [1.0, 1, 1, 1.0], [2, 2, 2, 0.0], [3, 3, 3, 0.0]])
+    new = np.array([[5.0, 6, 7, 0.2], [9, 9, 9, 0.0], [9, 9, 9, 0.0], [9, 9, 9, 0.0]])
+    # the call a step ago predicted this step at its row 1
+    np.testing.assert_allclose(ensemble_action([old, new], "gripper"), [5, 6, 7, 0.6])
+    np.testing.assert_allclose(ensemble_action([old, new], "all"), [3, 3.5, 4, 0.6])
+    np.testing.assert_allclose(ensemble_action([new], "all"), new[0])
+
+
+def test_action_ensemble_acts_one_step_at_a_time_and_forgets_at_reset(trained, tmp_path):
+    out, eps = trained
+    p = Policy.from_checkpoint(out, device="cpu", overrides=["n_action_steps=1", "action_ensemble=gripper"])
+    history = [obs(eps[0], 0), obs(eps[0], 1)]
+    first = p.act(history)
+    assert first.shape == (1, p.cfg.action_dim)
+    np.testing.assert_allclose(first[0], p.last_horizon[0])  # one call: nothing to average yet
+    older = p.last_horizon
+    second = p.act([obs(eps[0], 1), obs(eps[0], 2)])
+    np.testing.assert_allclose(second[0, :3], p.last_horizon[0, :3])
+    assert second[0, 3] == pytest.approx((older[1, 3] + p.last_horizon[0, 3]) / 2)
+    p.reset()
+    np.testing.assert_allclose(p.act(history)[0], first[0])  # same seed, no memory of the last episode
+    with pytest.raises(ConfigError, match="n_action_steps = 1"):
+        Policy.from_checkpoint(out, device="cpu", overrides=["n_action_steps=3", "action_ensemble=all"])
+    with pytest.raises(ConfigError, match="off, gripper or all"):
+        Policy.from_checkpoint(out, device="cpu", overrides=["n_action_steps=1", "action_ensemble=mean"])
+
+
 def test_act_rejects_bad_observations(trained):
     out, eps = trained
     p = Policy.from_checkpoint(out, device="cpu")

@@ -66,8 +66,10 @@ def test_flow_head_learns_the_demo_actions_in_one_step(tmp_path):
     assert err < 0.35 * constant, (float(err), float(constant))
 
 
-def make_trainer(tmp_path, steps, seed=0, ckpt_every=0):
+def make_trainer(tmp_path, steps, seed=0, ckpt_every=0, n_action_steps=None):
     cfg = small_cfg()
+    if n_action_steps is not None:
+        cfg.n_action_steps = n_action_steps
     frames = build_frames([reach_episode(i, steps=10) for i in range(2)], cfg, seed=seed)
     train = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, checkpoint_every=ckpt_every, seed=seed,
                         device="cpu")
@@ -86,6 +88,19 @@ def test_deterministic_for_a_seed(tmp_path):
         torch.testing.assert_close(v, weights(b)[k], rtol=0, atol=0)
     c = make_trainer(tmp_path / "c", 6, seed=1)
     assert c.run() != la
+
+
+def test_training_never_reads_n_action_steps(tmp_path):
+    """How many actions of a chunk are executed is a deploy-time choice: two runs that differ only
+    in n_action_steps train the same weights bit for bit, so a checkpoint can be re-scored with
+    `--set n_action_steps=N` and that is what a training with that default would have given."""
+    runs = []
+    for n in (1, 3):
+        tr = make_trainer(tmp_path / f"n{n}", 6, n_action_steps=n)
+        runs.append((tr.run(), weights(tr)))
+    assert runs[0][0] == runs[1][0]
+    for k, v in runs[0][1].items():
+        torch.testing.assert_close(v, runs[1][1][k], rtol=0, atol=0)
 
 
 def test_two_thread_training_is_repeatable(tmp_path):

@@ -414,6 +414,34 @@ def test_eval_record_and_deploy_logs_keep_what_the_policy_saw(dataset, tmp_path,
         assert [seq for seq, _ in got["/policy/target"]] == list(range(steps))
 
 
+def test_set_changes_how_eval_and_deploy_use_a_checkpoint(dataset, tmp_path, capsys):
+    """`--set n_action_steps=N` on eval and deploy: the policy is asked every N steps (counted in the
+    deploy log's chunks), the eval report says how the checkpoint was used, and a field that only
+    training can change is refused as a user error, not a traceback."""
+    from sgdapp.recorder.dataset import Dataset
+    from test_policy_view import decoded_policy_channels
+
+    ckpt = tmp_path / "ckpt"
+    assert main(["train", str(dataset), "--out", str(ckpt), "--steps", "2", "--batch", "8", "--points", "64",
+                 "--device", "cpu", "--threads", "1"]) == 0
+    steps, report = 6, tmp_path / "report.json"
+    assert main(["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", str(steps),
+                 "--set", "n_action_steps=2", "--set", "diffusion.inference_steps=4", "--out", str(report)]) == 0
+    assert json.loads(report.read_text())["policy_use"] == {"n_action_steps": 2, "inference_steps": 4}
+    for n in (1, 3):
+        log = tmp_path / f"deploy{n}"
+        assert main(["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", str(steps),
+                     "--width", "64", "--height", "48", "--log", str(log), "--set", f"n_action_steps={n}"]) == 0
+        (entry,) = Dataset.open(log).entries
+        assert len(decoded_policy_channels(entry.path)["/policy/chunk"]) == len(range(0, steps, n))
+    capsys.readouterr()
+    for argv in (["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1"],
+                 ["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle"]):
+        assert main([*argv, "--set", "horizon=8"]) == 2
+        err = capsys.readouterr().err
+        assert "can change after training" in err and "Traceback" not in err
+
+
 def test_every_entry_point_trains_the_same_default_length():
     """`sgdapp train`, the trainer's config and the TUI's train screen share one default, so a
     figure quoted for "the default recipe" is what each of them runs."""

@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from sgdapp.app.arg_types import add_policy_view_flags, checkpoint_folder
+from sgdapp.app.arg_types import add_inference_overrides, add_policy_view_flags, checkpoint_folder
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_tasks
 
@@ -42,6 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", type=Path, default=None,
                    help="dataset folder for the MCAP logs (default: CKPT-deploy next to the checkpoint)")
     add_policy_view_flags(p)
+    add_inference_overrides(p)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
@@ -72,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from sgdapp.app.deploy_session import DeployOptions, DeploySession
     from sgdapp.app.hardware import RigSpec, build_rig_or_exit
     from sgdapp.app.rollout import load_policy
+    from sgdapp.policy.config import ConfigError
     from sgdapp.policy.errors import PolicyError
 
     points = []
@@ -80,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
 
         points = parse_points(args.points)
     try:
-        policy = load_policy(str(args.ckpt), device=args.device)
-    except (PolicyError, OSError, ValueError, KeyError) as exc:
+        policy = load_policy(str(args.ckpt), device=args.device, overrides=args.overrides)
+    except (PolicyError, ConfigError, OSError, ValueError, KeyError) as exc:
         raise CliError(f"cannot load checkpoint {args.ckpt}: {exc}") from None
     log_dir = args.log or args.ckpt.resolve().parent / f"{args.ckpt.resolve().name}-deploy"
     opts = DeployOptions(task=args.task, checkpoint=str(args.ckpt), mask=args.mask, tracker=args.tracker,

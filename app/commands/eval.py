@@ -6,7 +6,13 @@ import argparse
 import json
 from pathlib import Path
 
-from sgdapp.app.arg_types import add_policy_view_flags, camera_offset, checkpoint_folder, region_scale
+from sgdapp.app.arg_types import (
+    add_inference_overrides,
+    add_policy_view_flags,
+    camera_offset,
+    checkpoint_folder,
+    region_scale,
+)
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
@@ -32,9 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="labels from the renderer (oracle) or the click segmenter + tracker")
     p.add_argument("--record", type=Path, default=None, help="also log every rollout as an MCAP episode here")
     add_policy_view_flags(p, "with --record: ")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                   help="change how the trained network is used: n_action_steps=N (actions executed per "
-                        "chunk) or diffusion.inference_steps=N (DDIM steps)")
+    add_inference_overrides(p)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, default=None, help="write the JSON report to this file too")

@@ -13,7 +13,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from sgdapp.app.arg_types import camera_offset, checkpoint_folder, region_scale
+from sgdapp.app.arg_types import add_inference_overrides, camera_offset, checkpoint_folder, region_scale
 from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task
 
@@ -49,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--demos", type=Path, default=None, help="the training dataset: check its seeds are disjoint")
     e.add_argument("--out", type=Path, default=None, help="write the JSON report here")
     e.add_argument("--view", choices=VIEWS, default="corner2", help=VIEW_HELP)
+    add_inference_overrides(e)
     e.set_defaults(func=cmd_eval)
 
 
@@ -84,9 +85,12 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     run, mw = _imports()
+    from sgdapp.policy.config import ConfigError
     from sgdapp.policy.errors import PolicyError
 
     _check_task(args.task, mw)
+    if args.expert and args.overrides:
+        raise CliError("--set changes how a checkpoint is used; the scripted expert has none")
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
     if args.ckpt is not None:
@@ -110,8 +114,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                          camera_offset=tuple(args.camera_offset), max_steps=args.steps or mw.EPISODE_STEPS)
     try:
         rep = run.evaluate(None if args.expert else args.ckpt, args.task, args.episodes, args.seed, cfg,
-                           demo_seeds=demo_seeds)
-    except PolicyError as exc:
+                           demo_seeds=demo_seeds, overrides=args.overrides)
+    except (PolicyError, ConfigError) as exc:
         raise CliError(f"cannot evaluate {args.ckpt}: {exc}") from None
     report = rep.to_dict()
     if args.out is not None:
