@@ -224,7 +224,7 @@ def aggregate(results: list[dict]) -> dict:
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         c, b = r["cell"], r["budget"]
-        budget = (b["steps"], b["batch"], tuple(b.get("train_args", ())))
+        budget = (b["steps"], b["batch"], tuple(b.get("train_args", ())), tuple(b.get("eval_set", ())))
         view = c.get("view") or "corner2"
         groups.setdefault((c["experiment"], c["task"], c["preset"], c["setting"], view, budget), []).append(r)
     table: dict[str, list[dict]] = {}
@@ -288,7 +288,8 @@ def markdown(table: dict) -> str:
             train_min = sum(r["train_wall_s"]) / len(r["train_wall_s"]) / 60
             rates = [s for s in r["steps_per_s"] if s]
             sps = f"{sum(rates) / len(rates):.2f}" if rates else "?"
-            training = (f"{r['budget']['steps']} x {r['budget']['batch']} | {train_min:.1f} | {sps}"
+            uses = "".join(f", {v}" for v in r["budget"].get("eval_set", []))
+            training = (f"{r['budget']['steps']} x {r['budget']['batch']}{uses} | {train_min:.1f} | {sps}"
                         if r["preset"] != EXPERT else "scripted, no training | - | -")
             lines.append(f"| {r['task']} | {preset_label(r, VARIANTS)} | {r['setting']} | {r.get('view', 'corner2')} | "
                          f"{100 * r['mean_success']:.1f} | {succ} | {ci} | {r['seeds']} | {training} |")
@@ -303,7 +304,9 @@ def markdown(table: dict) -> str:
 
 
 def budget_text(b: dict) -> str:
-    return " ".join([f"{b['steps']} x {b['batch']}", *b.get("train_args", [])])
+    """Steps x batch and train flags, then how the checkpoints were scored where `--eval-set` said."""
+    return " ".join([f"{b['steps']} x {b['batch']}", *b.get("train_args", []),
+                     *(f"--set {v}" for v in b.get("eval_set", []))])
 
 
 def mean_lines(rows: list[dict]) -> list[str]:

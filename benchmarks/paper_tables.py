@@ -396,6 +396,14 @@ def load_cells() -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(CELLS.rglob("*.json"))]
 
 
+def action_steps(cell: dict) -> int:
+    """How many actions of a chunk the cell's rollouts executed per policy call: as scored
+    (`policy_use`), else the checkpoint's own config (cells from before `policy_use`), else 3,
+    the default before there was either."""
+    use = cell.get("policy_use") or {}
+    return int(use.get("n_action_steps") or (cell.get("policy") or {}).get("n_action_steps") or 3)
+
+
 def aggregate(results: list[dict]) -> dict:
     """Mean success over training seeds per (budget, experiment, task, preset, setting); the
     table's keys are "experiment, budget tag"."""
@@ -419,6 +427,7 @@ def aggregate(results: list[dict]) -> dict:
                 "ci95_per_seed": [[r["ci95_low"], r["ci95_high"]] for r in rs],
                 "train_wall_s": [r["train_wall_s"] for r in rs],
                 "budget": rs[0]["budget"],
+                "actions_per_call": sorted({action_steps(r) for r in rs}),
                 # a variant's preset and train flags, as its cells recorded them
                 **({"variant": rs[0]["variant"]} if "variant" in rs[0] else {}),
             }
@@ -457,7 +466,9 @@ def markdown(table: dict) -> str:
             f"## {exp}",
             "",
             f"Budget: {budget['steps']} steps of batch {budget['batch']}"
-            f"{' (' + extra + ')' if extra else ''}; preset defaults otherwise (small network, 3.62M).",
+            f"{' (' + extra + ')' if extra else ''}; preset defaults otherwise (small network, 3.62M). "
+            f"Actions executed per policy call (n_action_steps): "
+            f"{', '.join(str(n) for n in sorted({n for r in rows for n in r['actions_per_call']}))}.",
             "",
             "| task | preset | setting | success % | per seed | episodes/seed | train min |",
             "|---|---|---|---|---|---|---|",
