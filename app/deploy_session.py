@@ -81,6 +81,8 @@ class DeploySession:
         self.results: list[RolloutResult] = []
         self.log = Dataset.create(options.log_dir) if options.log_dir is not None else None
         self._segmenter: Any = None  # the click segmenter, made on first use
+        self.last_fault: BaseException | None = None
+        """What ended the last episode or command early (None after a clean one or a recovery)."""
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> DeploySession:
@@ -94,6 +96,8 @@ class DeploySession:
         self._commands.put(("quit", None))
         if self._thread is not None:
             self._thread.join(timeout)
+        else:  # run in the caller's thread (headless): free the camera there
+            self.env.release_camera()
         self._publish(mode="closed")
 
     @property
@@ -118,7 +122,7 @@ class DeploySession:
         self.env.halt()
 
     def recover(self) -> None:
-        """Protective stop recovery on the real arm (the driver's unlock-and-restart sequence)."""
+        """Recover from the fault that ended the last episode (see `recover_from`)."""
         self._commands.put(("recover", None))
 
     def segment(self, obs: Observation, points: list) -> np.ndarray:
@@ -147,12 +151,11 @@ class DeploySession:
                     self._handle(cmd, arg)
                 except Exception as exc:  # keep the session alive and say what happened
                     log.exception("deploy command %s failed", cmd)
+                    self.last_fault = exc
                     self.rig.robot.stop()
                     self._publish(mode="error", message=f"{type(exc).__name__}: {exc}", **self._fault(exc))
         finally:
-            release = getattr(self.rig.camera, "release", None)
-            if release is not None:
-                release()
+            self.env.release_camera()
 
     @staticmethod
     def _fault(exc: BaseException | None) -> dict[str, Any]:
@@ -172,13 +175,59 @@ class DeploySession:
         elif cmd == "run":
             self._run_episode(arg)
         elif cmd == "recover":
-            robot = self.rig.robot
-            if not isinstance(robot, ProtectiveStopRecovery):
-                self._publish(message="this robot has no protective-stop recovery (the stand-in never stops)")
-                return
-            robot.recover_protective_stop()
+            done = self.recover_from(arg if arg is not None else self.last_fault)
+            self.last_fault = None
             self._publish(mode="done", recovery=(), robot_status=self._robot_status(),
-                          message="protective stop cleared, program restarted; n starts a new episode")
+                          message=f"{done}; n starts a new episode")
+
+    def recover_from(self, fault: BaseException | None) -> str:
+        """Bring the rig back after `fault` ended an episode; returns what was done, in words.
+
+        Raises an `SgdappError` whose message says why not where this cannot be done from the app
+        (an emergency stop, a camera that stays stalled, a gripper whose fault a reset does not clear).
+        Run it only once the cause has been looked at: a protective stop is unlocked, as the pendant
+        would after the operator's check.
+        """
+        from sgdapp.drivers.camera_watchdog import CameraStallError
+        from sgdapp.drivers.interfaces import RobotError
+        from sgdapp.drivers.robotiq import GripperError
+        from sgdapp.drivers.ur5e.robot import ControlProgramError
+        from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
+        from sgdapp.drivers.ur5e.servo_process import ServoProcessError
+
+        robot: Any = self.rig.robot
+
+        def need(method: str, what: str) -> Any:
+            fn = getattr(robot, method, None)
+            if fn is None:
+                raise RobotError(f"cannot recover from {what}: this robot has no {method}")
+            return fn
+
+        if fault is None:
+            return "nothing to recover"
+        if isinstance(fault, ProtectiveStopError):
+            if not isinstance(robot, ProtectiveStopRecovery):
+                raise RobotError("this robot has no protective-stop recovery (the stand-in never stops)")
+            robot.recover_protective_stop()
+            return "protective stop cleared, program restarted"
+        if isinstance(fault, GripperError):
+            need("recover_gripper", "a gripper fault")()
+            return "gripper reset"
+        if isinstance(fault, ServoProcessError):
+            raise RobotError(f"cannot recover here: {fault}; restart sgdapp deploy")
+        if isinstance(fault, RTDEConnectionError):
+            need("reconnect", "a lost connection")()
+            return "reconnected to the controller, program restarted"
+        if isinstance(fault, ControlProgramError):
+            need("start_program", "a stopped program")()
+            return "control program restarted"
+        if isinstance(fault, CameraStallError):
+            self.env.observe()  # raises CameraStallError again while no frame comes
+            return "the camera delivers frames again"
+        if isinstance(fault, RobotError) and "emergency stop" in str(fault):
+            raise RobotError("cannot recover from an emergency stop here: release it on the pendant, power on "
+                             "and release the brakes, then restart sgdapp deploy")
+        return "nothing to recover"
 
     def _robot_status(self) -> str:
         dash = getattr(self.rig.robot, "dashboard", None)
@@ -219,6 +268,7 @@ class DeploySession:
                     self._publish(logged=[*self.snapshot.logged, entry.path])
         assert result is not None  # the rollout returned: only an exception leaves it unset
         self.results.append(result)
+        self.last_fault = result.fault
         fault = self._fault(result.fault)
         verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")
         self._publish(mode="error" if fault else "done", result=result, episode=len(self.results),
@@ -248,7 +298,13 @@ class DeploySession:
             if writer is not None:
                 log_target(writer, rec, view_log)
 
-        result = run_episode(self.env, self.policy, labeler, self.env.observe(),
+        try:
+            first = self.env.observe()
+        except Exception as exc:  # a stalled camera, a lost state stream: the episode ends before its first step
+            self.env.end_episode(exc)
+            return RolloutResult(success=False, steps=0, steps_to_success=None, error=f"{type(exc).__name__}: {exc}",
+                                 fault=exc)
+        result = run_episode(self.env, self.policy, labeler, first,
                              EpisodeSettings(max_steps=opts.max_steps, extra_steps=opts.extra_steps),
                              on_step=on_step, should_stop=self.halted.is_set, after_step=after_step)
         if self.halted.is_set() and (result.error is None or isinstance(result.fault, HaltedError)):

@@ -231,9 +231,7 @@ class RecordSession:
             log.exception("record session failed")
             self._publish(mode="error", message=f"error: {type(exc).__name__}: {exc}")
         finally:
-            release = getattr(self.rig.camera, "release", None)
-            if release is not None:
-                release()
+            self.source.release_camera()
 
     def _handle(self, cmd: str, arg: Any) -> None:
         if not self.source.halted.is_set():

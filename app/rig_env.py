@@ -20,8 +20,10 @@ import threading
 
 import numpy as np
 from sgdapp.app.hardware import Rig, reset_scene
+from sgdapp.drivers.camera_watchdog import TimedCamera
 from sgdapp.drivers.interfaces import (
     Action,
+    Camera,
     CameraInfo,
     Observation,
     Robot,
@@ -112,12 +114,15 @@ class RigEnv:
 
     `servo_thread` (default: on for a real arm) streams from a servo stream owned by the env from
     the first step after `reset` until `end_episode`, `pause` or a halt. With `dry_run` a step
-    observes but moves nothing.
+    observes but moves nothing. A real rig's frames must come within `camera_timeout` s (the
+    stand-in renders synchronously and cannot stall).
     """
 
     def __init__(self, rig: Rig, control_hz: float = 10.0, max_steps: int | None = None,
-                 box: WorkspaceBox | None = None, servo_thread: bool | None = None, dry_run: bool = False) -> None:
+                 box: WorkspaceBox | None = None, servo_thread: bool | None = None, dry_run: bool = False,
+                 camera_timeout: float = 2.0) -> None:
         self.rig = rig
+        self.camera: Camera = rig.camera if rig.kind == "sim" else TimedCamera(rig.camera, camera_timeout)
         self.control_hz = control_hz
         self._max_steps = max_steps
         self.servo_thread = rig.kind != "sim" if servo_thread is None else servo_thread
@@ -294,10 +299,16 @@ class RigEnv:
     def camera_info(self) -> CameraInfo:
         return self.rig.camera.info
 
+    def release_camera(self) -> None:
+        """Free the camera's per-thread resources (call from the thread that ran the episodes)."""
+        release = getattr(self.camera, "release", None)
+        if release is not None:
+            release()
+
     def observe(self) -> Observation:
         s = self.rig.robot.state()
-        f = self.rig.camera.read()
-        cam = self.rig.camera.info
+        f = self.camera.read()
+        cam = self.camera.info
         return Observation(t=s.t, rgb=f.rgb, depth=f.depth, K=cam.K, T_base_camera=cam.T_base_camera, q=s.q,
                            tcp=s.tcp, gripper=s.gripper, h=s.h, labels=f.labels,
                            extras={"qd": s.qd, "fingertips": s.fingertips})

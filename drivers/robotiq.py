@@ -12,6 +12,7 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -24,6 +25,30 @@ VARIABLES = frozenset({"ACT", "GTO", "ATR", "ADR", "FOR", "SPE", "POS", "STA", "
 
 class GripperError(RobotError):
     """The gripper socket failed, or the gripper did not activate or move."""
+
+
+# The 2F-85's major faults (its manual's gFLT): the fingers stop and moves are ignored until a
+# reset, a rising edge of ACT. (0x05 and 0x07 are minor: a command before activation finished.)
+MAJOR_FAULTS = {
+    0x08: "maximum operating temperature exceeded",
+    0x09: "no communication for at least 1 s",
+    0x0A: "under the minimum operating voltage",
+    0x0B: "automatic release in progress",
+    0x0C: "internal processor fault",
+    0x0D: "activation fault",
+    0x0E: "overcurrent",
+    0x0F: "automatic release completed",
+}
+
+
+class GripperFaultError(GripperError):
+    """The gripper reports a major fault (`FLT`): its fingers stopped; the arm must stop too."""
+
+    def __init__(self, code: int, message: str = "") -> None:
+        self.code = int(code)
+        what = MAJOR_FAULTS.get(self.code, "unknown fault")
+        super().__init__(message or f"gripper fault {self.code:#04x} ({what}): the fingers stopped and the arm was "
+                                    "stopped; clear the cause, then reset the gripper")
 
 
 class ObjectStatus(IntEnum):
@@ -166,6 +191,26 @@ class RobotiqGripper:
                 raise GripperError("gripper did not activate (STA never reached 3)")
             time.sleep(0.01)
 
+    def fault(self) -> int:
+        """The major fault code `FLT` reports (0: none; minor codes read as 0)."""
+        code = self.get("FLT")
+        return code if code in MAJOR_FAULTS else 0
+
+    def reset(self) -> None:
+        """Clear a fault: a rising edge of ACT (deactivate, reactivate); raises GripperFaultError
+        if the fault is still reported after the reactivation."""
+        self.set(ACT=0)
+        self.set(ACT=1)
+        deadline = time.monotonic() + self.config.activation_timeout
+        while self.get("STA") != 3:
+            if time.monotonic() > deadline:
+                raise GripperError("gripper did not reactivate after a reset (STA never reached 3)")
+            time.sleep(0.01)
+        code = self.fault()
+        if code:
+            raise GripperFaultError(code, f"gripper fault {code:#04x} ({MAJOR_FAULTS[code]}) persists after a "
+                                          "reset: power-cycle the gripper or check its cabling")
+
     def move(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
         """Start a move; position 0 open .. 1 closed. Does not wait."""
         self.set(POS=to_byte(position), SPE=to_byte(speed), FOR=to_byte(force), GTO=1)
@@ -194,14 +239,21 @@ class GripperPoller:
 
     A robot's `state()` runs every control cycle; a socket round trip to the gripper there would
     cost the cycle its timing. A failing gripper (e-stop answers `?`, a lost socket) is retried
-    every 0.5 s and the last position kept.
+    every 0.5 s and the last position kept. Its fault register is read every `fault_every` polls
+    (100 ms): a new major fault is kept in `fault` and handed to `on_fault` once (the robot stops
+    the arm there, from this thread, whatever the control loop is busy with); `reset` clears it.
     """
 
-    def __init__(self, gripper: RobotiqGripper) -> None:
+    def __init__(self, gripper: RobotiqGripper, on_fault: Callable[[GripperFaultError], None] | None = None,
+                 fault_every: int = 5) -> None:
         self.gripper = gripper
         self.position = 0.0
+        self.on_fault = on_fault
+        self.fault_every = fault_every
+        self.fault: GripperFaultError | None = None
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
+        self._fault_lock = threading.Lock()
 
     def start(self) -> None:
         """Connect, activate and read the position once; then poll from a thread."""
@@ -213,14 +265,33 @@ class GripperPoller:
 
     def _run(self) -> None:
         failing = False
+        n = 0
         while not self._closing.wait(0.5 if failing else 0.02):
             try:
                 self.position = self.gripper.position()
+                n += 1
+                if n % self.fault_every == 0:
+                    self._check_fault(self.gripper.fault())
                 failing = False
             except RobotError as exc:
                 if not failing and not self._closing.is_set():
                     log.warning("gripper poll failed: %s", exc)
                 failing = True
+
+    def _check_fault(self, code: int) -> None:
+        with self._fault_lock:
+            if not code or self.fault is not None:
+                return
+            self.fault = err = GripperFaultError(code)
+        log.warning("%s", err)
+        if self.on_fault is not None:
+            self.on_fault(err)
+
+    def reset(self) -> None:
+        """Reset the gripper (clearing a fault) and forget the fault; raises if it persists."""
+        with self._fault_lock:
+            self.gripper.reset()
+            self.fault = None
 
     def close(self) -> None:
         self._closing.set()

@@ -2,8 +2,10 @@
 one line out, loopback only.
 
     protective_stop | emergency_stop | release_emergency_stop | drop_rtde | drop_gripper | drop_all
+    gripper_fault [CODE] [sticky]
 
-Each answers `ok` (or `error: ...`). A drop may name client ports to spare (`drop_rtde keep 41234`:
+`gripper_fault` faults the Robotiq (FLT = CODE, 0x0E overcurrent by default; `sticky`: a reset
+does not clear it). Each answers `ok` (or `error: ...`). A drop may name client ports to spare (`drop_rtde keep 41234`:
 the soak's own observer keeps watching). A real controller has no such port; `sgdapp mock-ur
 --fault-port N` opens it, so a soak can hit the mock the way the world hits a controller while
 the app under test runs in a process of its own.
@@ -58,13 +60,18 @@ class FaultPort:
             if cmd in self._actions and not rest:
                 self._actions[cmd]()
                 return "ok"
+            if cmd == "gripper_fault" and len(rest) <= 2 and set(rest[1:]) <= {"sticky"}:
+                code = int(rest[0], 0) if rest and rest[0] != "sticky" else 0x0E
+                self._mock.gripper.fault(code, sticky="sticky" in rest)
+                return "ok"
             if cmd in self._drops and (not rest or rest[0] == "keep"):
                 keep = frozenset(int(p) for p in rest[1:])
                 self._mock.drop_connections(*self._drops[cmd], keep=keep)
                 return "ok"
         except (ValueError, RuntimeError) as exc:
             return f"error: {exc}"
-        return f"error: unknown fault {' '.join(words)[:60]!r}; known: {', '.join([*self._actions, *self._drops])}"
+        known = ", ".join([*self._actions, *self._drops, "gripper_fault"])
+        return f"error: unknown fault {' '.join(words)[:60]!r}; known: {known}"
 
 
 def inject(port: int, fault: str, host: str = "127.0.0.1", timeout: float = 5.0) -> str:

@@ -3,6 +3,11 @@
 Replies are the exact strings real clients expect (`ack` without a newline, `VAR n\n`). A move
 ends at the destination (OBJ 3) or, when the fingers stall short of it, with contact (OBJ 2
 closing, 1 opening). Requests are queued and handed to the backend on the control thread.
+
+A fault (`fault(code)`, e.g. 0x0E overcurrent) is what a real 2F-85 does on one: `FLT` reports the
+code, the fingers stop where they are and moves are ignored until a reset (a rising edge of `ACT`:
+`SET ACT 0`, then `SET ACT 1`) clears it, unless the fault is sticky (a hardware fault that a
+reset does not cure).
 """
 
 from __future__ import annotations
@@ -28,12 +33,33 @@ class GripperEmulator:
         self._still = 0
         self._requested = 0
         self._command: tuple[float, float, float] | None = None
+        self._hold = False  # a fault stopped the fingers: hand the backend a stop at their position
         self.estopped = False
+        self._sticky = False
+
+    def fault(self, code: int = 0x0E, sticky: bool = False) -> None:
+        """Fault the gripper: `FLT` = code, the fingers stop, moves are ignored until a reset."""
+        if not 0x08 <= code <= 0x0F:
+            raise ValueError(f"gripper fault code {code:#04x}: a major fault is 0x08..0x0F")
+        with self._lock:
+            self.vars["FLT"] = code
+            self._sticky = sticky
+            self._moving = False
+            self._command = None
+            self._hold = True
+
+    @property
+    def faulted(self) -> bool:
+        with self._lock:
+            return self.vars["FLT"] != 0
 
     def apply(self) -> None:
         """Hand a pending move to the backend (on the control thread: backends are not thread-safe)."""
         with self._lock:
             cmd, self._command = self._command, None
+            if self._hold:
+                self._hold = False
+                cmd = (self._last, 1.0, 1.0)  # stop where the fingers are
         if cmd is not None:
             self.backend.set_gripper(*cmd)
 
@@ -78,9 +104,12 @@ class GripperEmulator:
                     values = {k: max(0, min(255, int(v))) for k, v in pairs}
                 except ValueError:
                     return b"ack"
+                rising = values.get("ACT") == 1 and self.vars["ACT"] == 0
                 for k, v in values.items():
                     if k in self.vars and k not in ("STA", "OBJ", "FLT", "PRE", "POS"):
                         self.vars[k] = v
+                if rising and not self._sticky:
+                    self.vars["FLT"] = 0  # a reset clears a fault
                 if "ACT" in values:
                     if values["ACT"] == 0:
                         self.vars["STA"] = 0
@@ -91,7 +120,7 @@ class GripperEmulator:
                 if "POS" in values:
                     self._requested = values["POS"]
                     self.vars["PRE"] = values["POS"]
-                if values.get("GTO") == 1 and self.vars["STA"] == 3:
+                if values.get("GTO") == 1 and self.vars["STA"] == 3 and not self.vars["FLT"]:
                     self.vars["OBJ"] = 0
                     self._moving = True
                     self._still = 0

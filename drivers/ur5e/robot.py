@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 from sgdapp.drivers import interfaces
 from sgdapp.drivers.interfaces import RobotError, RobotState, UnreachableTargetError
-from sgdapp.drivers.robotiq import GripperPoller, RobotiqConfig, RobotiqGripper
+from sgdapp.drivers.robotiq import GripperFaultError, GripperPoller, RobotiqConfig, RobotiqGripper
 from sgdapp.drivers.transforms import matrix_to_pose, matrix_to_rotvec, pose_to_matrix
 from sgdapp.drivers.ur5e import urscript
 from sgdapp.drivers.ur5e.dashboard import PROTECTIVE_STOP_RECOVERY, DashboardClient, DashboardConfig
@@ -35,14 +35,25 @@ ROBOT_MODE_RUNNING, ROBOT_MODE_IDLE, ROBOT_MODE_POWER_OFF = 7, 5, 3
 RUNTIME_PLAYING = 2
 
 
-def command_gripper(gripper: RobotiqGripper | None, position: float, speed: float, force: float) -> None:
+def command_gripper(gripper: RobotiqGripper | None, position: float, speed: float, force: float,
+                    poller: GripperPoller | None = None) -> None:
     """The one gripper command of both UR5e drivers (in-process and servo process): refused when
-    there is no gripper or a value is not finite, so a NaN action never reaches the hand."""
+    there is no gripper, a value is not finite (so a NaN action never reaches the hand), or the
+    gripper is faulted (until `recover_gripper`)."""
     if gripper is None:
         raise RobotError("no gripper configured (use_gripper=False)")
     if not all(np.isfinite(v) for v in (position, speed, force)):
         raise RobotError("gripper command is not finite")
+    if poller is not None and poller.fault is not None:
+        raise poller.fault
     gripper.move(position, speed, force)
+
+
+def reset_gripper(poller: GripperPoller | None) -> None:
+    """Both drivers' `recover_gripper`: reset a faulted (or reconnect a dropped) gripper."""
+    if poller is None:
+        raise RobotError("no gripper configured (use_gripper=False)")
+    poller.reset()
 
 
 def robot_state(t: float, q: np.ndarray, qd: np.ndarray, tcp_pose: np.ndarray, gripper: float,
@@ -138,7 +149,8 @@ class UR5eRobot:
         self._mode = Mode.IDLE
         self._wrote = False
         self._lock = threading.RLock()
-        self._poller = GripperPoller(self.gripper) if self.gripper is not None else None
+        self._poller = GripperPoller(self.gripper, self._on_gripper_fault) if self.gripper is not None else None
+        self._gripper_fault: GripperFaultError | None = None  # raised once by the next sync()
         self._connected = False
         if connect:
             self.connect()
@@ -325,6 +337,9 @@ class UR5eRobot:
         self._wrote = False
         st = self.rtde.wait_for_update(timeout=self.config.sync_timeout)
         self._check_program(st)
+        fault, self._gripper_fault = self._gripper_fault, None
+        if fault is not None:
+            raise fault
         return self._to_robot_state(st)
 
     # -- commands ------------------------------------------------------------------------------
@@ -435,7 +450,17 @@ class UR5eRobot:
     # -- gripper -------------------------------------------------------------------------------
 
     def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
-        command_gripper(self.gripper, position, speed, force)
+        command_gripper(self.gripper, position, speed, force, self._poller)
+
+    def _on_gripper_fault(self, fault: GripperFaultError) -> None:
+        """The poller saw a gripper fault (its thread): stop the arm now; the next sync() raises it."""
+        self.stop()
+        self._gripper_fault = fault
+
+    def recover_gripper(self) -> None:
+        """Reset the gripper after a fault (or reconnect its socket); raises if it stays faulted."""
+        reset_gripper(self._poller)
+        self._gripper_fault = None
 
     # -- recovery ------------------------------------------------------------------------------
 

@@ -28,12 +28,12 @@ import numpy as np
 from sgdapp.drivers.interfaces import Action, Robot, RobotError, RobotState
 from sgdapp.drivers.loop_stats import LoopStats
 from sgdapp.drivers.motion import JointLimits, MotionStreamer, step_goal
-from sgdapp.drivers.robotiq import GripperPoller, RobotiqConfig, RobotiqGripper
+from sgdapp.drivers.robotiq import GripperFaultError, GripperPoller, RobotiqConfig, RobotiqGripper
 from sgdapp.drivers.servo_loop import ServoLoopError
 from sgdapp.drivers.ur5e import servo_child, state_ring
 from sgdapp.drivers.ur5e import servo_ipc as ipc
 from sgdapp.drivers.ur5e.dashboard import DashboardClient, DashboardConfig
-from sgdapp.drivers.ur5e.robot import command_gripper, robot_state
+from sgdapp.drivers.ur5e.robot import command_gripper, reset_gripper, robot_state
 from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
 from sgdapp.drivers.ur5e.state_ring import RingRecord, StateRing
 from sgdapp.drivers.ur5e.urscript import ProgramState
@@ -59,7 +59,7 @@ class ProcessRobot:
         self.pid = 0  # the servo process's
         self.gripper = (RobotiqGripper(RobotiqConfig(cfg.host, cfg.gripper_port, cfg.connect_timeout))
                         if cfg.use_gripper else None)
-        self._poller = GripperPoller(self.gripper) if self.gripper is not None else None
+        self._poller = GripperPoller(self.gripper, self._on_gripper_fault) if self.gripper is not None else None
         self.dashboard = (DashboardClient(DashboardConfig(cfg.host, cfg.dashboard_port, cfg.connect_timeout))
                           if cfg.use_dashboard else None)
         self._proc: Any = None
@@ -341,7 +341,20 @@ class ProcessRobot:
         return self.state()
 
     def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
-        command_gripper(self.gripper, position, speed, force)
+        command_gripper(self.gripper, position, speed, force, self._poller)
+
+    def _on_gripper_fault(self, fault: GripperFaultError) -> None:
+        """The poller saw a gripper fault (its thread): stop the arm now, whatever the 10 Hz loop is
+        busy with; the next wait or sync raises the fault, as one from the servo process."""
+        self.stop()
+        with self._fault_cond:
+            self._fault = fault
+            self._fault_cond.notify_all()
+
+    def recover_gripper(self) -> None:
+        """Reset the gripper after a fault (or reconnect its socket); raises if it stays faulted."""
+        reset_gripper(self._poller)
+        self._clear_fault()
 
     # -- recovery ------------------------------------------------------------------------------
     def recover_protective_stop(self, timeout: float = 10.0) -> None:

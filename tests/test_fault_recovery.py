@@ -1,0 +1,246 @@
+"""Faults during a deploy that the app must notice by itself (issue 16, section 2).
+
+- A gripper fault (the Robotiq's FLT register, injected at the mock's URCap socket) stops the arm
+  at once, from the gripper's poller, while the 10 Hz loop is busy elsewhere; the loop's next wait
+  raises it; a reset clears it, and a fault that a reset does not clear is said so.
+- A camera that stops delivering frames ends the episode with `CameraStallError` within the
+  camera timeout and the arm stopped, instead of blocking the loop forever; once frames come
+  again the camera works again.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from sgdapp.app.hardware import Rig
+from sgdapp.app.rig_env import RigEnv
+from sgdapp.app.rollout import OracleLabeler, run_episode
+from sgdapp.drivers.camera_watchdog import CameraStallError, TimedCamera
+from sgdapp.drivers.interfaces import Action, CameraFrame, CameraInfo, RobotState
+from sgdapp.drivers.mock_ur.backend import KinematicArm
+from sgdapp.drivers.mock_ur.controller import MockConfig, MockPorts, MockURController
+from sgdapp.drivers.mock_ur.fault_port import FaultPort, inject
+from sgdapp.drivers.motion import WorkspaceBox
+from sgdapp.drivers.robotiq import GripperFaultError
+from sgdapp.drivers.ur5e.robot import UR5eConfig
+from sgdapp.drivers.ur5e.servo_process import ProcessRobot, ServoProcessConfig
+from sgdapp.drivers.ur5e.urscript import ProgramState
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def mock():
+    m = MockURController(KinematicArm(), MockConfig(ports=MockPorts.ephemeral(), powered=True)).start()
+    yield m
+    m.close()
+
+
+def _hog(seconds: float) -> None:
+    end = time.monotonic() + seconds
+    x = 0
+    while time.monotonic() < end:
+        for _ in range(1000):
+            x += 1
+
+
+class _NoCamera:
+    info = CameraInfo(8, 6, np.eye(3), np.eye(4))
+
+    def read(self) -> CameraFrame:
+        raise AssertionError("not read here")
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_fault_port_faults_the_gripper(mock: MockURController) -> None:
+    port = FaultPort(mock).start()
+    try:
+        assert inject(port.port, "gripper_fault 0x0C sticky") == "ok"
+        assert mock.gripper.faulted and mock.gripper.vars["FLT"] == 0x0C
+        assert inject(port.port, "gripper_fault 3").startswith("error: gripper fault code 0x03")
+        assert "gripper_fault" in inject(port.port, "gripper_explodes")
+    finally:
+        port.close()
+
+
+def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(mock: MockURController) -> None:
+    robot = ProcessRobot(ServoProcessConfig(robot=UR5eConfig.for_ports(mock.ports, power_on=True)))
+    rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
+    env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())  # the kinematic arm starts off the stand-in's table
+    env.observe = lambda: None  # type: ignore[method-assign]  # no camera here: only the motion matters
+    errors: list[BaseException] = []
+    busy = threading.Event()
+
+    def loop() -> None:
+        try:
+            env.step(Action(np.array([0.0, 0.0, -0.05]), 0.0))  # 5 cm down: 0.4 s of travel, 0.1 s of it here
+            busy.set()
+            _hog(1.5)  # "inference": the loop does not look at the stream
+            env.step(Action(np.zeros(3), 0.0))  # its next wait hears of the fault
+        except BaseException as exc:
+            errors.append(exc)
+
+    try:
+        t = threading.Thread(target=loop)
+        t.start()
+        assert busy.wait(10.0), errors
+        assert np.abs(mock.robot_state().qd).max() > 0.01  # moving when the gripper faults
+        mock.gripper.fault(0x0E)
+        t_fault = time.monotonic()
+        rest_since = None
+        while rest_since is None or time.monotonic() - rest_since < 0.05:
+            assert time.monotonic() - t_fault < 1.0, "the arm did not stop on the gripper fault"
+            moving = np.abs(mock.robot_state().qd).max() > 1e-6
+            rest_since = None if moving else (rest_since or time.monotonic())
+            time.sleep(0.001)
+        assert rest_since - t_fault < 0.5  # the poller's 100 ms + braking, not the loop's 1.5 s
+        assert t.is_alive()  # the loop was still "inferring"
+        assert mock.program is not None and mock.program.state == ProgramState.HALT_STOP
+        t.join(10.0)
+        assert len(errors) == 1 and isinstance(errors[0], GripperFaultError), errors
+        assert "gripper fault 0x0e (overcurrent)" in str(errors[0]) and "arm was stopped" in str(errors[0])
+        with pytest.raises(GripperFaultError):  # refused until the gripper is reset
+            robot.set_gripper(1.0)
+        robot.recover_gripper()
+        assert mock.gripper.vars["FLT"] == 0
+        robot.set_gripper(1.0)  # works again
+        mock.gripper.fault(0x0C, sticky=True)  # a fault that a reset does not clear is said so
+        deadline = time.monotonic() + 5.0
+        while robot._poller is not None and robot._poller.fault is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        with pytest.raises(GripperFaultError, match="persists after a reset"):
+            robot.recover_gripper()
+    finally:
+        rig.close()
+
+
+class _Robot:
+    """A still arm (every call answered at once) that counts its stops."""
+
+    period = 0.002
+
+    def __init__(self) -> None:
+        tcp = np.eye(4)
+        tcp[:3, 3] = (0.4, 0.0, 0.3)
+        tcp[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        self._state = RobotState(0.0, np.zeros(6), np.zeros(6), tcp, 0.0, np.zeros((2, 3)))
+        self.stops = 0
+
+    def state(self) -> RobotState:
+        return self._state
+
+    def servo_tcp(self, tcp: np.ndarray) -> None:
+        pass
+
+    def servo_joints(self, q: np.ndarray) -> None:
+        pass
+
+    def sync(self) -> RobotState:
+        return self._state
+
+    def set_gripper(self, position: float, speed: float = 1.0, force: float = 1.0) -> None:
+        pass
+
+    def stop(self) -> None:
+        self.stops += 1
+
+    def hold(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class _StallingCamera:
+    """Frames until `stall` is set; then `read` blocks until `resume` is set."""
+
+    info = CameraInfo(8, 6, np.eye(3), np.eye(4))
+
+    def __init__(self) -> None:
+        self.stall, self.resume = threading.Event(), threading.Event()
+        self.reads = 0
+
+    def read(self) -> CameraFrame:
+        self.reads += 1
+        if self.stall.is_set():
+            self.resume.wait()
+        return CameraFrame(0.0, np.zeros((6, 8, 3), np.uint8), np.ones((6, 8), np.float32),
+                           np.ones((6, 8), np.int32))
+
+    def close(self) -> None:
+        pass
+
+
+class _Still:
+    n_obs_steps = 1
+
+    def __init__(self, camera: _StallingCamera, at: int) -> None:
+        self.camera, self.at, self.calls = camera, at, 0
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, history: list) -> list[Action]:
+        self.calls += 1
+        if self.calls == self.at:
+            self.camera.stall.set()
+        return [Action(np.zeros(3), 0.0)]
+
+
+def test_a_stalled_camera_ends_the_episode_with_the_arm_stopped_and_frames_come_back() -> None:
+    camera, robot = _StallingCamera(), _Robot()
+    rig = Rig(robot=robot, camera=camera, kind="ur5e")  # type: ignore[arg-type]
+    env = RigEnv(rig, servo_thread=False, box=WorkspaceBox(), camera_timeout=0.3)
+    out: list = []
+
+    def episode() -> None:
+        first = env.observe()
+        t0 = time.monotonic()
+        out.append(run_episode(env, _Still(camera, at=3), OracleLabeler(), first))
+        out.append(time.monotonic() - t0)
+
+    t = threading.Thread(target=episode, daemon=True)
+    t.start()
+    t.join(10.0)
+    assert not t.is_alive(), "the loop is stuck in the camera's read (no stall timeout)"
+    result, _ = out
+    assert isinstance(result.fault, CameraStallError), result.error
+    assert "no frame within 0.3 s" in (result.error or "")
+    assert result.steps == 2 and robot.stops >= 1  # the third step's frame never came: arm stopped
+    with pytest.raises(CameraStallError, match="still stalled"):
+        env.observe()
+    camera.stall.clear()
+    camera.resume.set()  # the camera comes back: the stuck frame is dropped, a fresh one read
+    reads = camera.reads
+    env.observe()
+    assert camera.reads == reads + 1
+    env.release_camera()
+
+
+def test_timed_camera_reads_in_one_thread_and_passes_errors_through() -> None:
+    seen: set[int] = set()
+
+    class Cam(_StallingCamera):
+        def read(self) -> CameraFrame:
+            seen.add(threading.get_ident())
+            if self.reads == 2:
+                self.reads += 1
+                raise OSError("unplugged")
+            return super().read()
+
+    cam = TimedCamera(Cam(), timeout=1.0)
+    cam.read()
+    cam.read()
+    with pytest.raises(OSError, match="unplugged"):
+        cam.read()
+    cam.read()
+    assert len(seen) == 1 and threading.get_ident() not in seen
+    cam.release()
+    with pytest.raises(ValueError):
+        TimedCamera(Cam(), timeout=0.0)
