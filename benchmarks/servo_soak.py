@@ -31,7 +31,6 @@ import argparse
 import asyncio
 import json
 import os
-import random
 import subprocess
 import sys
 import tempfile
@@ -41,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from soak_support import free_offset, object_pixel
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -64,18 +64,6 @@ class SoakConfig:
 
 
 # -- the processes around the app -------------------------------------------------------------------
-def _free_offset() -> int:
-    from sgdapp.drivers.mock_ur.controller import MockPorts, port_free
-
-    for _ in range(50):
-        off = random.randint(1000, 65535 - 63352)
-        ports = MockPorts().offset(off)
-        if all(port_free(p) for p in (ports.rtde, ports.dashboard, ports.primary, ports.secondary,
-                                      ports.realtime, ports.gripper)):
-            return off
-    raise RuntimeError("no free port offset for the mock")
-
-
 def start_mock(cfg: SoakConfig, offset: int, stats: Path, seconds: float) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "sgdapp.app.cli", "mock-ur", "--powered", "--task", cfg.task,
            "--port-offset", str(offset), "--stats", str(stats), "--seconds", str(seconds)]
@@ -139,15 +127,6 @@ def start_burners(n: int) -> list[subprocess.Popen]:
 
 
 # -- the app ----------------------------------------------------------------------------------------
-def _object_pixel(obs: Any) -> tuple[int, int]:
-    """A pixel on the first task object (the stand-in's labels stand in for the operator's eye)."""
-    ys, xs = np.nonzero(obs.labels == 1)
-    if len(xs) == 0:
-        return obs.rgb.shape[1] // 2, obs.rgb.shape[0] // 2
-    k = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
-    return int(xs[k]), int(ys[k])
-
-
 def _headless(session: Any, t_end: float) -> None:
     from sgdapp.policy.perception.segment import ClickPoint
 
@@ -156,7 +135,7 @@ def _headless(session: Any, t_end: float) -> None:
         snap = session.snapshot
         if snap.mode == "error":
             raise RuntimeError(snap.message)
-        x, y = _object_pixel(snap.obs)
+        x, y = object_pixel(snap.obs)
         labels = session.segment(snap.obs, [ClickPoint(float(x), float(y), positive=True, obj=1)])
         session._handle("run", labels)
         _report_episode(session)
@@ -198,7 +177,7 @@ async def _tui(session: Any, t_end: float) -> None:
                 session.snapshot.mode == "mask" and screen._mask_for is session.snapshot.obs))
             if session.snapshot.mode == "error":
                 raise RuntimeError(session.snapshot.message)
-            x, y = _object_pixel(session.snapshot.obs)
+            x, y = object_pixel(session.snapshot.obs)
             view = screen.query_one("#colour", ClickableImage)
             await pilot.click("#colour", offset=view.fit.to_cell(x, y))
             await until(pilot, lambda: screen.labels is not None and bool((screen.labels > 0).any()))
@@ -265,7 +244,7 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     from sgdapp.drivers.mock_ur.controller import MockPorts
 
     with tempfile.TemporaryDirectory(prefix="servo-soak-") as tmp:
-        offset = _free_offset()
+        offset = free_offset()
         stats_path = Path(tmp) / "mock.json"
         mock = start_mock(cfg, offset, stats_path, 60.0 * cfg.minutes + 600.0)
         burners = start_burners(cfg.burners)
