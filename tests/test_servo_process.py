@@ -193,6 +193,56 @@ def test_killing_the_app_makes_the_servo_process_stop_the_arm(tmp_path, start_mo
         observer.close()
 
 
+BIG_APP = """
+import torch  # the deploy app's size: its threads and ~800 MB that the kernel frees when it is killed
+big = [torch.ones(50_000_000) for _ in range(4)]
+""" + APP
+
+
+def test_a_killed_apps_servo_process_stops_the_arm_before_the_kernel_has_freed_the_app(tmp_path, start_mock_ur):
+    """Issue 16, section 2 (found by benchmarks/fault_soak.py): re-parenting and the pipe's EOF come
+    only once the kernel has freed the killed app's memory, 0.6-1.3 s for a torch-sized app on a
+    loaded machine, and the servo process went on streaming the last target until then. It now
+    sees the app's exit begin (PF_EXITING) and stops the arm within a few cycles."""
+    ports = start_mock_ur(tmp_path, "--backend", "kinematic")
+    observer = RTDEClient(RTDEConfig(port=ports.rtde))
+    observer.connect()
+    observer.start()
+    app = subprocess.Popen([sys.executable, "-c", BIG_APP, str(ports.rtde - 30004)], stdout=subprocess.PIPE,
+                           text=True)
+    try:
+        app.stdout.readline()
+        deadline = time.monotonic() + 30.0
+        while np.abs(observer.wait_for_update().actual_qd).max() < 0.1:  # cruising towards the target
+            assert time.monotonic() < deadline, "the app never moved the arm"
+        os.kill(app.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        at_rest = None
+        while time.monotonic() - t_kill < 2.0:
+            st = observer.wait_for_update()
+            moving = np.abs(st.actual_qd).max() > 1e-6
+            at_rest = None if moving else (at_rest or st.received - t_kill)
+        assert at_rest is not None and at_rest < 0.3, at_rest
+    finally:
+        if app.poll() is None:
+            app.kill()
+        app.wait(30)
+        observer.close()
+
+
+def test_app_exiting_reads_the_kernels_view() -> None:
+    from sgdapp.drivers.ur5e.servo_child import app_exiting
+
+    assert not app_exiting(os.getpid())
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 10.0
+    while not app_exiting(zombie.pid):  # exited, not yet reaped: a zombie
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    zombie.wait()
+    assert app_exiting(zombie.pid)  # reaped: no such process
+
+
 # -- the parts ------------------------------------------------------------------------------------
 def test_state_ring_gives_the_newest_whole_record_and_rejects_a_torn_one() -> None:
     import multiprocessing as mp

@@ -10,8 +10,11 @@ package is checked, answered at once with the next servo target, and published t
 Safety, whatever happens to the app:
 - a fault in the stream (a halt, a protective stop, a lost connection, a refused target) stops the
   arm and is reported to the app, which raises it as the same exception;
-- the app gone (its end of the pipe closed, or this process re-parented) stops the arm, ends the
-  control program and exits;
+- the app gone stops the arm, ends the control program and exits. "Gone" is seen the moment the
+  kernel starts on the app's exit (Linux: PF_EXITING in /proc/<pid>/stat, checked every 5 ms),
+  not only once the app's end of the pipe is closed or this process re-parented: those come
+  after the kernel has freed the app's memory, which took a torch-sized app 0.6-1.3 s on a loaded
+  2-core machine, while this loop went on streaming the last target;
 - SIGTERM does the same; SIGINT is ignored (Ctrl-C is the app's to handle: it closes the robot);
 - if this process dies, the control program's watchdog halts the arm (it stops seeing fresh
   sequence numbers).
@@ -42,6 +45,8 @@ from sgdapp.drivers.ur5e.state_ring import LoopMode, StateRing
 log = logging.getLogger(__name__)
 
 _DEFERRED = object()  # a call answered later (a joint move replies when it ends)
+_PF_EXITING = 0x4  # include/linux/sched.h: the task has begun to exit
+_EXIT_CHECK = 0.005  # s between two looks at the app's process
 _REST_QD = 1e-3  # rad/s: a joint move has ended when no joint is faster than this
 
 
@@ -105,6 +110,24 @@ class _JointMove:
         return np.array(self.out.new_position)
 
 
+def app_exiting(pid: int) -> bool:
+    """Whether process `pid` has begun to exit: PF_EXITING in its /proc stat flags (set when the
+    kernel acts on a fatal signal, before the process's memory and files are released), or a
+    zombie, or no such process. False where /proc cannot tell (not Linux)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read()
+    except FileNotFoundError:
+        return True
+    except OSError:
+        return False
+    fields = stat.rsplit(b")", 1)[-1].split()  # after "pid (comm)": state, ppid, pgrp, session, tty, tpgid, flags
+    try:
+        return fields[0] in (b"Z", b"X", b"x") or bool(int(fields[6]) & _PF_EXITING)
+    except (IndexError, ValueError):
+        return False
+
+
 class ServoChild:
     """The loop: `run()` until the app closes it or goes away."""
 
@@ -135,6 +158,7 @@ class ServoChild:
         self._last_echo = -1
         self.closing = False
         self._pid = os.getpid()
+        self._exit_checked = 0.0
 
     # -- the loop ------------------------------------------------------------------------------
     def run(self) -> None:
@@ -144,7 +168,7 @@ class ServoChild:
                 if self._terminated:
                     self._abandon("terminated (SIGTERM)")
                     break
-                if os.getppid() != self.parent_pid:
+                if os.getppid() != self.parent_pid or self._app_exiting():
                     self._abandon("the app's process is gone")
                     break
                 self._turn()
@@ -153,6 +177,14 @@ class ServoChild:
             self._abandon(f"internal error: {type(exc).__name__}: {exc}")
         finally:
             self.conn.close()
+
+    def _app_exiting(self) -> bool:
+        """The app's process has begun to exit (killed, crashed), at most every `_EXIT_CHECK` s."""
+        now = time.monotonic()
+        if now - self._exit_checked < _EXIT_CHECK:
+            return False
+        self._exit_checked = now
+        return app_exiting(self.parent_pid)
 
     def _turn(self) -> None:
         rtde = self.robot.rtde
