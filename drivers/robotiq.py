@@ -240,12 +240,12 @@ class GripperPoller:
     A robot's `state()` runs every control cycle; a socket round trip to the gripper there would
     cost the cycle its timing. A failing gripper (e-stop answers `?`, a lost socket) is retried
     every 0.5 s and the last position kept. Its fault register is read every `fault_every` polls
-    (100 ms): a new major fault is kept in `fault` and handed to `on_fault` once (the robot stops
+    (every 40 ms): a new major fault is kept in `fault` and handed to `on_fault` once (the robot stops
     the arm there, from this thread, whatever the control loop is busy with); `reset` clears it.
     """
 
     def __init__(self, gripper: RobotiqGripper, on_fault: Callable[[GripperFaultError], None] | None = None,
-                 fault_every: int = 5) -> None:
+                 fault_every: int = 2) -> None:
         self.gripper = gripper
         self.position = 0.0
         self.on_fault = on_fault

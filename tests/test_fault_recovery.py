@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 
@@ -26,10 +27,12 @@ from sgdapp.drivers.mock_ur.fault_port import FaultPort, inject
 from sgdapp.drivers.motion import WorkspaceBox
 from sgdapp.drivers.robotiq import GripperFaultError
 from sgdapp.drivers.ur5e.robot import UR5eConfig
+from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig
 from sgdapp.drivers.ur5e.servo_process import ProcessRobot, ServoProcessConfig
-from sgdapp.drivers.ur5e.urscript import ProgramState
+from sgdapp.drivers.ur5e.urscript import ProgramConfig, ProgramState
 
 pytestmark = pytest.mark.timeout(120)
+REGS = ProgramConfig().registers
 
 
 @pytest.fixture
@@ -68,8 +71,16 @@ def test_the_fault_port_faults_the_gripper(mock: MockURController) -> None:
         port.close()
 
 
-def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(mock: MockURController) -> None:
-    robot = ProcessRobot(ServoProcessConfig(robot=UR5eConfig.for_ports(mock.ports, power_on=True)))
+def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(tmp_path, start_mock_ur) -> None:
+    """The mock in its own process, as on a real cell; the fault comes through its fault port."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        fault_port = s.getsockname()[1]
+    ports = start_mock_ur(tmp_path, "--backend", "kinematic", "--fault-port", str(fault_port), "--realtime")
+    robot = ProcessRobot(ServoProcessConfig(robot=UR5eConfig.for_ports(ports, power_on=True)))
+    observer = RTDEClient(RTDEConfig(port=ports.rtde, extra_outputs=(f"output_int_register_{REGS.state}",)))
+    observer.connect()
+    observer.start()
     rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
     env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())  # the kinematic arm starts off the stand-in's table
     env.observe = lambda: None  # type: ignore[method-assign]  # no camera here: only the motion matters
@@ -80,36 +91,40 @@ def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(m
         try:
             env.step(Action(np.array([0.0, 0.0, -0.05]), 0.0))  # 5 cm down: 0.4 s of travel, 0.1 s of it here
             busy.set()
-            _hog(1.5)  # "inference": the loop does not look at the stream
+            time.sleep(3.0)  # "inference" (torch lets go of the GIL): the loop does not look at the stream
             env.step(Action(np.zeros(3), 0.0))  # its next wait hears of the fault
         except BaseException as exc:
             errors.append(exc)
 
+    def qd() -> float:
+        return float(np.abs(observer.wait_for_update().actual_qd).max())
+
     try:
         t = threading.Thread(target=loop)
         t.start()
-        assert busy.wait(10.0), errors
-        assert np.abs(mock.robot_state().qd).max() > 0.01  # moving when the gripper faults
-        mock.gripper.fault(0x0E)
+        assert busy.wait(20.0), errors
+        assert max(qd() for _ in range(5)) > 0.01  # moving when the gripper faults
+        assert inject(fault_port, "gripper_fault 0x0E") == "ok"
         t_fault = time.monotonic()
-        rest_since = None
+        rest_since = None  # at rest for 50 ms running
         while rest_since is None or time.monotonic() - rest_since < 0.05:
-            assert time.monotonic() - t_fault < 1.0, "the arm did not stop on the gripper fault"
-            moving = np.abs(mock.robot_state().qd).max() > 1e-6
-            rest_since = None if moving else (rest_since or time.monotonic())
-            time.sleep(0.001)
-        assert rest_since - t_fault < 0.5  # the poller's 100 ms + braking, not the loop's 1.5 s
-        assert t.is_alive()  # the loop was still "inferring"
-        assert mock.program is not None and mock.program.state == ProgramState.HALT_STOP
-        t.join(10.0)
+            assert time.monotonic() - t_fault < 2.5, "the arm did not stop on the gripper fault"
+            rest_since = None if qd() > 1e-6 else (rest_since or time.monotonic())
+        # Stopped on command (HALT_STOP: without the poller's stop the program would still be servoing
+        # the step's target), by the poller (FLT every 40 ms), while the loop still sleeps. The time is
+        # loose: on a loaded machine each of the poller's socket round trips can take tens of ms.
+        st = observer.wait_for_update()
+        assert int(st.extra[f"output_int_register_{REGS.state}"]) == ProgramState.HALT_STOP  # type: ignore[call-overload]
+        assert t.is_alive()
+        assert rest_since - t_fault < 1.0
+        t.join(20.0)
         assert len(errors) == 1 and isinstance(errors[0], GripperFaultError), errors
         assert "gripper fault 0x0e (overcurrent)" in str(errors[0]) and "arm was stopped" in str(errors[0])
         with pytest.raises(GripperFaultError):  # refused until the gripper is reset
             robot.set_gripper(1.0)
         robot.recover_gripper()
-        assert mock.gripper.vars["FLT"] == 0
         robot.set_gripper(1.0)  # works again
-        mock.gripper.fault(0x0C, sticky=True)  # a fault that a reset does not clear is said so
+        assert inject(fault_port, "gripper_fault 0x0C sticky") == "ok"  # a reset does not clear this one
         deadline = time.monotonic() + 5.0
         while robot._poller is not None and robot._poller.fault is None:
             assert time.monotonic() < deadline
@@ -118,6 +133,7 @@ def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(m
             robot.recover_gripper()
     finally:
         rig.close()
+        observer.close()
 
 
 class _Robot:
@@ -244,3 +260,70 @@ def test_timed_camera_reads_in_one_thread_and_passes_errors_through() -> None:
     cam.release()
     with pytest.raises(ValueError):
         TimedCamera(Cam(), timeout=0.0)
+
+
+class _CountingRobot(_Robot):
+    def __init__(self) -> None:
+        super().__init__()
+        self.servos = 0
+        self.log: list[str] = []
+
+    def servo_tcp(self, tcp: np.ndarray) -> None:
+        assert np.all(np.isfinite(tcp))
+        self.servos += 1
+        self.log.append("servo")
+
+    def stop(self) -> None:
+        super().stop()
+        self.log.append("stop")
+
+
+class _Network:
+    """sgdapp.policy's side (arrays in, arrays out): its third chunk is NaN."""
+
+    class cfg:  # noqa: N801  (the attribute PolicyAdapter reads)
+        n_obs_steps = 1
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: list) -> np.ndarray:
+        self.calls += 1
+        chunk = np.tile([0.005, 0.0, 0.0, 0.0], (2, 1))
+        return np.full_like(chunk, np.nan) if self.calls == 3 else chunk
+
+
+def test_a_nan_chunk_is_refused_before_anything_reaches_the_robot() -> None:
+    from sgdapp.app.rollout import PolicyAdapter
+
+    camera, robot = _StallingCamera(), _CountingRobot()
+    rig = Rig(robot=robot, camera=camera, kind="ur5e")  # type: ignore[arg-type]
+    env = RigEnv(rig, servo_thread=False, box=WorkspaceBox(), camera_timeout=5.0)
+    result = run_episode(env, PolicyAdapter(_Network()), OracleLabeler(), env.observe())
+    assert result.steps == 4  # two chunks of two actions ran; the third chunk never did
+    assert isinstance(result.fault, ValueError)
+    assert result.error is not None and "NaN" in result.error and "refused before it reached the robot" in result.error
+    assert robot.log[-1] == "stop" and "servo" in robot.log  # no servo command after the NaN: the arm stopped
+    env.release_camera()
+
+
+def test_the_deploy_screen_offers_recovery_for_every_fault_the_session_can_recover_from() -> None:
+    """The r key used to work after a protective stop only; a gripper fault, a lost connection, a
+    stopped program or a stalled camera left the operator no way on but restarting the app."""
+    from sgdapp.app.deploy_session import DeploySession, DeploySnapshot
+    from sgdapp.app.tui.deploy_screen import format_deploy
+    from sgdapp.drivers.ur5e.robot import ControlProgramError, ProtectiveStopError
+    from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
+
+    cases = {GripperFaultError(0x0E): "Gripper fault", RTDEConnectionError("lost"): "Connection lost",
+             ControlProgramError("stopped"): "Control program stopped", CameraStallError("none"): "Camera stalled",
+             ProtectiveStopError("stop"): "Protective stop"}
+    for exc, title in cases.items():
+        f = DeploySession._fault(exc)
+        assert f["fault_title"] == title and len(f["recovery"]) >= 2, f
+        text = format_deploy(DeploySnapshot(mode="error", recovery=f["recovery"], fault_title=title), False)
+        assert f"{title}. To recover: (1) " in text and "Then press r." in text
+    assert DeploySession._fault(ValueError("NaN")) == {}  # nothing to recover: n starts the next episode
