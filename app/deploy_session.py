@@ -43,6 +43,8 @@ class DeploySnapshot:
     message: str = ""
     robot_status: str = ""
     recovery: tuple[str, ...] = ()
+    """After a fault the session can recover from (`recover`): the steps, the operator's first."""
+    fault_title: str = ""  # what that fault was, in two words ("Protective stop", "Gripper fault", ...)
     policy_ms: float = 0.0
     logged: list[Path] = field(default_factory=list)
 
@@ -159,8 +161,28 @@ class DeploySession:
 
     @staticmethod
     def _fault(exc: BaseException | None) -> dict[str, Any]:
+        """The snapshot's fields for a fault `recover` can deal with (empty for the others)."""
         if isinstance(exc, ProtectiveStopError):
-            return {"recovery": tuple(exc.recovery), "robot_status": "PROTECTIVE STOP"}
+            return {"recovery": tuple(exc.recovery), "robot_status": "PROTECTIVE STOP",
+                    "fault_title": "Protective stop"}
+        from sgdapp.drivers.camera_watchdog import CameraStallError
+        from sgdapp.drivers.robotiq import GripperError
+        from sgdapp.drivers.ur5e.robot import ControlProgramError
+        from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
+
+        steps = {
+            GripperError: ("Gripper fault", ("Check the gripper: an obstruction, its cable, the URCap.",
+                                             "The app resets the gripper (deactivate, reactivate).")),
+            RTDEConnectionError: ("Connection lost", ("Check the network between this computer and the controller.",
+                                                      "The app reconnects and restarts its control program.")),
+            ControlProgramError: ("Control program stopped", ("Check why it stopped (pendant, dashboard, a halt).",
+                                                              "The app restarts its control program.")),
+            CameraStallError: ("Camera stalled", ("Check the camera's cable and driver.",
+                                                  "The app waits for a fresh frame.")),
+        }
+        for cls, (title, recovery) in steps.items():
+            if isinstance(exc, cls):
+                return {"recovery": recovery, "fault_title": title}
         return {}
 
     def _handle(self, cmd: str, arg: Any) -> None:
@@ -169,6 +191,7 @@ class DeploySession:
                 self.seed = int(arg)
             obs = self.env.reset(self.seed)
             self._publish(mode="mask", obs=obs, labels=None, step=0, seed=self.seed, result=None, recovery=(),
+                          fault_title="",
                           robot_status=self._robot_status(),
                           message="click the task objects (enter accepts)" if self.options.mask == "click"
                           else "oracle mask: enter starts")
@@ -177,7 +200,7 @@ class DeploySession:
         elif cmd == "recover":
             done = self.recover_from(arg if arg is not None else self.last_fault)
             self.last_fault = None
-            self._publish(mode="done", recovery=(), robot_status=self._robot_status(),
+            self._publish(mode="done", recovery=(), fault_title="", robot_status=self._robot_status(),
                           message=f"{done}; n starts a new episode")
 
     def recover_from(self, fault: BaseException | None) -> str:
@@ -273,8 +296,8 @@ class DeploySession:
         verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")
         self._publish(mode="error" if fault else "done", result=result, episode=len(self.results),
                       policy_ms=float(np.median(result.policy_ms)) if result.policy_ms else 0.0,
-                      robot_status=self._robot_status() if not fault else fault["robot_status"],
-                      recovery=fault.get("recovery", ()),
+                      robot_status=fault.get("robot_status") or self._robot_status(),
+                      recovery=fault.get("recovery", ()), fault_title=fault.get("fault_title", ""),
                       message=f"episode {len(self.results)}: {verdict} after {result.steps} steps"
                               f"{' (' + result.error + ')' if result.error else ''}; n: next scene, escape: quit")
         self.seed += 1

@@ -98,8 +98,11 @@ class PolicyAdapter:
             hit = self._arrays.get(id(o)) or previous.get(id(o))
             self._arrays[id(o)] = hit if hit is not None and hit[0] is o else (o, observation_arrays(o))
         chunk = np.asarray(self.policy.act([self._arrays[id(o)][1] for o in history]), dtype=np.float64)
-        if chunk.ndim != 2 or chunk.shape[1] < 4 or not np.all(np.isfinite(chunk)):
-            raise ValueError(f"policy chunk has shape {chunk.shape} or is not finite")
+        if chunk.ndim != 2 or chunk.shape[1] < 4:
+            raise ValueError(f"the policy returned a chunk of shape {chunk.shape}, not (steps, >= 4)")
+        if not np.all(np.isfinite(chunk)):
+            raise ValueError("the policy returned a non-finite action (NaN or inf); refused before it reached the "
+                             "robot, arm stopped")
         return [Action(row[:3].copy(), float(row[3]), float(row[4]) if len(row) > 4 else 0.0, "policy")
                 for row in chunk]
 

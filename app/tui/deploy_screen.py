@@ -2,8 +2,9 @@
 
 Mouse (mask phase, click masks): left click positive, right or shift+click negative; tab next
 object, u undo, c clear. Keys: enter accept the mask and start the closed loop, space stop (the
-arm halts within one control cycle), n next scene, r recover from a protective stop (real arm,
-after the listed steps), escape quit. The view shows colour with the tracked labels overlaid
+arm halts within one control cycle), n next scene, r recover from the fault that ended the episode
+(a protective stop, a gripper fault, a lost connection, a stopped program, a stalled camera; after the
+listed steps), escape quit. The view shows colour with the tracked labels overlaid
 and depth; on a real arm the dashboard's robot and safety modes are shown as well.
 """
 
@@ -29,8 +30,8 @@ def format_deploy(s: DeploySnapshot, dry_run: bool) -> str:
     if s.robot_status:
         lines.append(s.robot_status)
     if s.recovery:
-        lines.append("Protective stop. To recover: " + "  ".join(f"({i + 1}) {t}" for i, t in enumerate(s.recovery))
-                     + "  Then press r.")
+        steps = "  ".join(f"({i + 1}) {t}" for i, t in enumerate(s.recovery))
+        lines.append(f"{s.fault_title or 'Fault'}. To recover: {steps}  Then press r.")
     lines.append(s.message)
     return "\n".join(lines)
 
