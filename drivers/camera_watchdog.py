@@ -9,7 +9,10 @@ its frame, when it comes, is stale and dropped, and the next read asks for a fre
 camera can be used again once it delivers.
 
 All reads run in that one thread, so a camera that binds a rendering context to the thread
-that reads it (the stand-in's EGL renderer) keeps working; `release` frees it there too.
+that reads it (the stand-in's EGL renderer) keeps working; `release` frees it there too. The
+first read in that thread may take `first_timeout` instead: a camera starts up there (a renderer
+and its context are made, a RealSense streams its first frames), which took the stand-in's camera
+over 2 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
@@ -37,11 +40,13 @@ class _Job:
 class TimedCamera:
     """Implements `Camera` around `camera`, each `read` bounded by `timeout` seconds."""
 
-    def __init__(self, camera: Camera, timeout: float = 1.0) -> None:
-        if not timeout > 0:
-            raise ValueError("the camera timeout must be positive")
+    def __init__(self, camera: Camera, timeout: float = 1.0, first_timeout: float = 20.0) -> None:
+        if not timeout > 0 or not first_timeout > 0:
+            raise ValueError("the camera timeouts must be positive")
         self.camera = camera
         self.timeout = float(timeout)
+        self.first_timeout = max(float(first_timeout), self.timeout)
+        self._fresh = True  # the next read is the first in a new reading thread
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._stuck: _Job | None = None  # a read that outlasted its deadline and has not returned yet
@@ -66,6 +71,7 @@ class TimedCamera:
         if self._thread is None or not self._thread.is_alive():
             self._thread = threading.Thread(target=self._worker, name="camera-read", daemon=True)
             self._thread.start()
+            self._fresh = True
         job = _Job(fn)
         self._jobs.put(job)
         return job
@@ -79,9 +85,10 @@ class TimedCamera:
                                        "it stopped delivering; check its cable and driver")
             self._stuck = None  # it came back; that frame is stale, ask for a fresh one
         job = self._submit(self.camera.read)
-        if not job.done.wait(self.timeout):
+        timeout, self._fresh = (self.first_timeout if self._fresh else self.timeout), False
+        if not job.done.wait(timeout):
             self._stuck = job
-            raise CameraStallError(f"the camera delivered no frame within {self.timeout:.1f} s; the arm was stopped "
+            raise CameraStallError(f"the camera delivered no frame within {timeout:.1f} s; the arm was stopped "
                                    "(check the camera, then start a new episode)")
         if job.error is not None:
             raise job.error

@@ -327,3 +327,21 @@ def test_the_deploy_screen_offers_recovery_for_every_fault_the_session_can_recov
         text = format_deploy(DeploySnapshot(mode="error", recovery=f["recovery"], fault_title=title), False)
         assert f"{title}. To recover: (1) " in text and "Then press r." in text
     assert DeploySession._fault(ValueError("NaN")) == {}  # nothing to recover: n starts the next episode
+
+
+def test_the_first_frame_may_take_longer_than_the_rest() -> None:
+    """A camera starts up in its reading thread (a renderer and its GL context, a RealSense's first
+    frames): the stand-in's first frame took over 2 s under load, so a first read used to be
+    reported as a stalled camera."""
+
+    class Slow(_StallingCamera):
+        def read(self) -> CameraFrame:
+            time.sleep(0.4 if self.reads in (0, 2) else 0.0)
+            return super().read()
+
+    cam = TimedCamera(Slow(), timeout=0.2, first_timeout=2.0)
+    cam.read()  # 0.4 s: the first one, allowed
+    cam.read()
+    with pytest.raises(CameraStallError, match=r"within 0\.2 s"):
+        cam.read()  # 0.4 s later on: a stall
+    cam.release()
