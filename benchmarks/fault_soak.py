@@ -64,7 +64,7 @@ REST_QD = 1e-3  # rad/s: at rest below this on every joint
 WATCHDOG = 0.1  # s, the control program's (the driver's default)
 STOP_DECEL = 15.0  # rad/s^2, the program's stopj deceleration (ProgramConfig.stop_deceleration)
 SAFETY_DECEL = 20.0  # rad/s^2, the mock's protective-stop braking (MockConfig.protective_decel)
-GRIPPER_POLL = 0.1  # s, how often the gripper poller reads FLT
+GRIPPER_POLL = 0.1  # s allowed for the gripper poller to see FLT (it reads it every 40 ms)
 CAMERA_TIMEOUT = 2.0  # s, RigEnv's camera deadline
 MARGIN = 0.05  # s: the controller's side (a few cycles, the observer's clock)
 APP_MARGIN = 0.15  # s: where the app must notice the fault itself (a loaded machine's scheduling)
@@ -93,7 +93,7 @@ BOUNDS = {
     "drop_rtde": "watchdog 100 ms + v/15 + 50 ms",
     "protective_stop": "v/20 + 50 ms",
     "program_stop": "v/15 + 50 ms",
-    "gripper_fault": "FLT poll 100 ms + v/15 + 150 ms",
+    "gripper_fault": "FLT seen 100 ms + v/15 + 150 ms",
     "camera_stall": "camera timeout 2 s + v/15 + 150 ms",
     "nan_policy": "v/15 + 150 ms (from the NaN chunk)",
     "sigkill": "watchdog 100 ms + v/15 + 50 ms",
@@ -111,7 +111,7 @@ class Planned:
 def schedule(seed: int, episodes: int, rate: float, max_steps: int, kinds: tuple[str, ...] = KINDS,
              every_kind: bool = False) -> list[Planned | None]:
     """Which episodes get which fault at which step, from `seed` alone. With `every_kind`, the
-    first faulted episodes take every kind once (in a seeded order), as many more as it needs."""
+    first episodes take every kind once (in a seeded order); the rest are faulted at `rate`."""
     rng = random.Random(seed)
     plan: list[Planned | None] = []
     order = list(kinds)
@@ -121,11 +121,8 @@ def schedule(seed: int, episodes: int, rate: float, max_steps: int, kinds: tuple
         faulted = rng.random() < rate
         kind = rng.choice(kinds)
         at = rng.randint(lo, hi)
-        if every_kind and order:
-            left = episodes - i
-            faulted = faulted or left <= len(order) or i == 0
-            if faulted:
-                kind = order.pop(0)
+        if every_kind and order:  # the first episodes take every kind once
+            faulted, kind = True, order.pop(0)
         plan.append(Planned(i, kind, at) if faulted else None)
     return plan
 
@@ -302,27 +299,35 @@ def child_main(args: argparse.Namespace) -> int:
 class Observer:
     """The mock's state stream, read by this process on an RTDE connection of its own.
 
-    Samples are timed by their arrival here (this machine's monotonic clock, which the deploy
-    child's fault times share): a late read only makes a stop look slower, never faster. (The
-    mock's own timestamps advance one period per cycle and fall behind the wall clock when the
-    mock is starved, while its braking follows the wall clock.)
+    Samples are timed by the controller's clock (its timestamps: one period per cycle, the mock
+    running at real-time priority as a controller's cycle is hard real time), so a read of this
+    process delayed by the machine's load does not make a stop look slower. A moment of this
+    machine's monotonic clock (which the deploy child's fault times share) is put on the
+    controller's clock by the promptest sample of the 2 s before it: a sample never arrives
+    before it was sent. The reading thread asks for SCHED_FIFO 5 (below the mock's 10 and the
+    servo process's 20) and reads the socket itself: a starved reader would make the mock skip
+    packages to it (`gap_s` in the records says how long the longest hole after a fault was).
     """
 
     def __init__(self, port: int) -> None:
         from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig
 
-        self.client = RTDEClient(RTDEConfig(port=port, stream_timeout=5.0))
+        self.client = RTDEClient(RTDEConfig(port=port, stream_timeout=5.0, reader_thread=False))
         self.client.connect()
         self.client.start()
         self.local_port = self.client.local_port
-        self.samples: list[tuple[float, float]] = []  # (arrival, max |qd|)
+        self.samples: list[tuple[float, float, float]] = []  # (arrival, controller time, max |qd|)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.error: str | None = None
+        self.priority = ""
         self._thread = threading.Thread(target=self._run, name="observer", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
+        from sgdapp.drivers.realtime import PriorityRequest, raise_priority
+
+        self.priority = raise_priority(PriorityRequest("fifo", fifo=5))
         last = -1.0
         try:
             while not self._stop.is_set():
@@ -331,38 +336,56 @@ class Observer:
                     continue
                 last = st.timestamp
                 with self._lock:
-                    self.samples.append((st.received, float(np.max(np.abs(st.actual_qd)))))
+                    self.samples.append((st.received, st.timestamp, float(np.max(np.abs(st.actual_qd)))))
                     if len(self.samples) > 200_000:
                         del self.samples[:100_000]
         except Exception as exc:  # reported with the results: the observer must see every fault
             if not self._stop.is_set():
                 self.error = _one_line(exc)
 
-    def _window(self, t0: float, t1: float) -> list[tuple[float, float]]:
+    def ctrl(self, t: float) -> float:
+        """Monotonic moment `t` on the controller's clock."""
         with self._lock:
-            return [(ts, s) for ts, s in self.samples if t0 <= ts <= t1]
+            recent = ([arr - ts for arr, ts, _ in self.samples[-2000:] if t - 2.0 <= arr <= t]
+                      or [arr - ts for arr, ts, _ in self.samples[-2000:]])
+        if not recent:
+            raise RuntimeError("the observer has seen no state")
+        return t - min(recent)
+
+    def _window(self, t0: float, t1: float) -> list[tuple[float, float]]:
+        """(controller time, max |qd|) of the samples between controller times t0 and t1."""
+        with self._lock:
+            return [(ts, v) for _, ts, v in self.samples if t0 <= ts <= t1]
 
     def speed(self, t: float, window: float = 0.05) -> float:
-        """The fastest joint's speed just before `t` (median over `window`)."""
-        v = [s for _, s in self._window(t - window, t)]
+        """The fastest joint's speed just before monotonic `t` (median over `window`)."""
+        c = self.ctrl(t)
+        v = [s for _, s in self._window(c - window, c)]
         return float(np.median(v)) if v else 0.0
 
-    def time_to_rest(self, t_fault: float, t_end: float) -> float:
-        """Seconds from `t_fault` to the first sample after which every |qd| < REST_QD until `t_end`."""
-        window = self._window(t_fault, t_end)
-        last_moving = t_fault
-        for ts, s in window:
-            if s >= REST_QD:
+    def time_to_rest(self, t_fault: float, t_end: float) -> tuple[float, float]:
+        """Seconds from `t_fault` to the first sample after which every |qd| < REST_QD until
+        `t_end` (both monotonic; measured on the controller's clock), and the longest hole
+        between samples up to then (the stop time is an upper bound by at most that much)."""
+        c0 = self.ctrl(t_fault)
+        window = self._window(c0, c0 + (t_end - t_fault))
+        last_moving = c0
+        for ts, v in window:
+            if v >= REST_QD:
                 last_moving = ts
         after = [ts for ts, _ in window if ts > last_moving]
-        return (after[0] - t_fault) if after else float("inf")
+        if not after:
+            return float("inf"), float("inf")
+        times = [c0] + [ts for ts, _ in window if ts <= after[0]]
+        return after[0] - c0, float(np.max(np.diff(times))) if len(times) > 1 else 0.0
 
     def trace(self, t_fault: float, seconds: float = 0.6, every: float = 0.02) -> list[tuple[float, float]]:
         """(s after the fault, max |qd|) every `every` s for `seconds`: what the arm did."""
+        c0 = self.ctrl(t_fault)
         out: list[tuple[float, float]] = []
-        for ts, s in self._window(t_fault, t_fault + seconds):
-            if not out or ts - t_fault - out[-1][0] >= every:
-                out.append((round(ts - t_fault, 4), round(s, 6)))
+        for ts, v in self._window(c0, c0 + seconds):
+            if not out or ts - c0 - out[-1][0] >= every:
+                out.append((round(ts - c0, 4), round(v, 6)))
         return out
 
     def close(self) -> None:
@@ -383,7 +406,11 @@ class Child:
         threading.Thread(target=self._read, daemon=True).start()
         ready = self.wait("ready", timeout=180.0)
         if ready is None:
-            raise RuntimeError(f"the deploy session did not start (exit {self.proc.poll()}); see its log")
+            if self.proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(30)
+            raise RuntimeError(f"the deploy session did not start (exit {self.proc.poll()}); see deploy.log")
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
@@ -446,6 +473,7 @@ class SoakConfig:
     every_kind: bool = False
     kinds: tuple[str, ...] = KINDS
     unlock_delay: float = 5.0
+    mock_realtime: bool = True
     width: int = 96
     height: int = 72
     task: str = "pick-place"
@@ -459,6 +487,7 @@ class FaultRecord:
     injected: bool = False
     speed: float = 0.0  # rad/s, fastest joint at the fault
     inject_s: float = 0.0  # s from sending the fault to its acknowledgement (the stop is timed from then)
+    gap_s: float = 0.0  # the longest hole in the observer's samples between the fault and rest
     stop_s: float = float("inf")
     bound_s: float = 0.0
     at_rest: bool = False
@@ -480,17 +509,19 @@ class FaultRecord:
                 and self.recovered and self.next_ok is not False and not self.problems)
 
 
-def start_mock(cfg: SoakConfig, offset: int, log: Any) -> tuple[subprocess.Popen, int]:
+def start_mock(cfg: SoakConfig, offset: int, log: Any) -> tuple[subprocess.Popen, int, str]:
     cmd = [sys.executable, "-m", "sgdapp.app.cli", "mock-ur", "--powered", "--task", cfg.task, "--port-offset",
            str(offset), "--fault-port", "0", "--unlock-delay", str(cfg.unlock_delay), "--seconds", "86400"]
+    if cfg.mock_realtime:
+        cmd.append("--realtime")  # a controller's cycle is hard real time (SCHED_FIFO where allowed)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
     if "mock UR controller" not in line or "faults " not in line:
         raise RuntimeError(f"mock-ur did not start: {line}")
-    fault_port = int(line.split("faults ")[1].split(")")[0])
+    fault_port = int(line.split("faults ")[1].split(")")[0].split(",")[0])
     threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()  # type: ignore[union-attr]
-    return proc, fault_port
+    return proc, fault_port, line.strip()
 
 
 def _index(log: Path) -> dict[str, str]:
@@ -586,7 +617,7 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     ports = MockPorts().offset(offset)
     mock_log = open(cfg.out / "mock.log", "w")  # noqa: SIM115  (open for the whole soak)
     child_log = open(cfg.out / "deploy.log", "w")  # noqa: SIM115
-    mock, fault_port = start_mock(cfg, offset, mock_log)
+    mock, fault_port, mock_line = start_mock(cfg, offset, mock_log)
     observer = Observer(ports.rtde)
     load = [os.getloadavg()[0]]
     t0 = time.monotonic()
@@ -595,11 +626,21 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     known: dict[str, str] = {}
     child: Child | None = None
     kills = 0
+    start_failures: list[str] = []
+
+    def start_child() -> Child:
+        """A new deploy session; one retry, counted (a session that cannot start is the soak's end)."""
+        try:
+            return Child(cfg, offset, log, child_log)
+        except RuntimeError as exc:
+            start_failures.append(str(exc))
+            return Child(cfg, offset, log, child_log)
+
     pending_next: FaultRecord | None = None
     try:
         for i, p in enumerate(plan):
             if child is None:
-                child = Child(cfg, offset, log, child_log)
+                child = start_child()
             print(f"episode {i + 1}/{cfg.episodes}: {p.kind + ' at step ' + str(p.at_step) if p else 'no fault'}",
                   flush=True)
             child.send(cmd="episode", seed=1000 + i, at=p.at_step if p else None)
@@ -632,9 +673,10 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
                 pending_next = None
             t_sent = time.monotonic()
             inject(p.kind, child, fault_port, ports.dashboard, observer, kills)
-            # The fault took effect by the time the mock (or the kill) answered; the request's own
-            # latency (a starved mock's dashboard thread) is kept apart, not charged to the stop.
-            t_fault = time.monotonic()
+            # The fault took effect by the time the mock answered; the request's own latency (a starved
+            # mock's dashboard thread) is kept apart, not charged to the stop. A kill takes effect when
+            # sent (the wait that follows is for reaping the process).
+            t_fault = t_sent if p.kind == "sigkill" else time.monotonic()
             rec.inject_s = t_fault - t_sent
             rec.speed = max(observer.speed(t_sent), observer.speed(t_fault))
             rec.injected = True
@@ -664,7 +706,10 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
             rec.bound_s = bound(p.kind, rec.speed)
             # Watch the arm past the bound before anything moves it again (recovery, the next episode).
             time.sleep(max(0.0, t_fault + rec.bound_s + 0.5 - time.monotonic()))
-            rec.stop_s = observer.time_to_rest(t_fault, time.monotonic())
+            try:
+                rec.stop_s, rec.gap_s = observer.time_to_rest(t_fault, time.monotonic())
+            except RuntimeError as exc:
+                rec.problems.append(str(exc))
             rec.at_rest = rec.stop_s <= rec.bound_s
             rec.trace = observer.trace(t_fault)
             check_dataset(log, known, rec, killed)
@@ -685,7 +730,7 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
                     child = None
             elif killed:
                 try:
-                    child = Child(cfg, offset, log, child_log)  # a new session, the same dataset
+                    child = start_child()  # a new session, the same dataset
                     rec.recovered, rec.reason = True, "new session on the same dataset"
                 except RuntimeError as exc:
                     rec.reason = str(exc)
@@ -715,7 +760,8 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     final = ds.validate()
     return {"config": {**asdict(cfg), "ckpt": str(cfg.ckpt), "out": str(cfg.out)},
             "faults": [{**asdict(r), "ok": r.ok} for r in records], "clean": clean,
-            "wall_s": time.monotonic() - t0, "load": load, "cpus": os.cpu_count(),
+            "wall_s": time.monotonic() - t0, "load": load, "cpus": os.cpu_count(), "mock": mock_line,
+            "observer_priority": observer.priority, "session_start_failures": start_failures,
             "dataset": {"episodes": len(ds.entries), "complete": sum(e.complete for e in ds.entries),
                         "problems": [(p.file, p.message) for p in final]}}
 
@@ -748,8 +794,11 @@ def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
                  f"{': ' + '; '.join(clean['errors'][:5]) if clean['errors'] else ''}")
     lines.append(f"dataset: {ds['episodes']} episodes, {ds['complete']} complete, validate: "
                  f"{ds['problems'] or 'no problems'}")
+    if result.get("session_start_failures"):
+        lines.append(f"deploy sessions that failed to start (retried): {result['session_start_failures']}")
     lines.append(f"wall {result['wall_s'] / 60:.1f} min, {result['cpus']} CPUs, load "
-                 f"{result['load'][0]:.1f}-{result['load'][-1]:.1f}")
+                 f"{result['load'][0]:.1f}-{result['load'][-1]:.1f}; observer {result.get('observer_priority', '?')}; "
+                 f"{result.get('mock', '')[:160]}")
     lines.append("bounds: " + "; ".join(f"{k} {v}" for k, v in BOUNDS.items() if k in result["config"]["kinds"]))
     for r in faults:
         if not r["ok"]:
@@ -792,9 +841,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fault-rate", type=float, default=0.33)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-steps", type=int, default=20, help="10 Hz steps per episode")
-    ap.add_argument("--every-kind", action="store_true", help="the first faults take every kind once")
+    ap.add_argument("--every-kind", action="store_true", help="the first episodes take every kind once")
     ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset of " + ", ".join(KINDS))
     ap.add_argument("--unlock-delay", type=float, default=5.0, help="the mock's protective-stop unlock delay, s")
+    ap.add_argument("--no-mock-realtime", action="store_true", help="leave the mock at normal priority")
     ap.add_argument("--width", type=int, default=96)
     ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--json", type=Path, default=None, help="write every record here (default OUT/fault_soak.json)")
@@ -806,7 +856,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes >= 1, --fault-rate in [0, 1], --max-steps >= 8")
     cfg = SoakConfig(ckpt=args.ckpt, out=args.out, episodes=args.episodes, fault_rate=args.fault_rate,
                      seed=args.seed, max_steps=args.max_steps, every_kind=args.every_kind, kinds=kinds,
-                     unlock_delay=args.unlock_delay, width=args.width, height=args.height)
+                     unlock_delay=args.unlock_delay, mock_realtime=not args.no_mock_realtime, width=args.width,
+                     height=args.height)
     result = run_soak(cfg)
     lines, ok = summarise(result)
     (args.json or args.out / "fault_soak.json").write_text(json.dumps(result, indent=1, default=str))
