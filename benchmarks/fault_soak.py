@@ -2,6 +2,7 @@
 
     python benchmarks/fault_soak.py --ckpt CKPT --episodes 100 --fault-rate 0.33 --seed 0 --out DIR
         [--max-steps 20] [--every-kind] [--kinds drop_rtde,...] [--unlock-delay 5] [--json FILE]
+    python benchmarks/fault_soak.py summarise DIR/fault_soak.json    # the table, of a running soak too
 
 `sgdapp mock-ur` runs in its own process (with its fault port); the deploy session runs in a
 child process this script controls (`fault_soak.py child`), built the way `sgdapp deploy
@@ -525,9 +526,9 @@ def start_mock(cfg: SoakConfig, offset: int, log: Any) -> tuple[subprocess.Popen
 
 
 def _index(log: Path) -> dict[str, str]:
-    from sgdapp.recorder.dataset import Dataset
+    from sgdapp.recorder.dataset import INDEX_NAME, Dataset
 
-    if not (log / "index.json").exists() and not log.exists():
+    if not (log / INDEX_NAME).exists():
         return {}
     return {e.file: e.sha256 for e in Dataset.open(log).entries}
 
@@ -605,7 +606,9 @@ def inject(kind: str, child: Child, fault_port: int, dashboard_port: int, observ
         raise ValueError(kind)
 
 
-def run_soak(cfg: SoakConfig) -> dict[str, Any]:
+def run_soak(cfg: SoakConfig, progress: Path | None = None) -> dict[str, Any]:
+    """The soak; with `progress`, its results so far are written there after every episode (an
+    interrupted soak, Ctrl-C or SIGTERM, still ends with what it measured)."""
     from sgdapp.drivers.mock_ur.controller import MockPorts
 
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -637,8 +640,29 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
             return Child(cfg, offset, log, child_log)
 
     pending_next: FaultRecord | None = None
+    run = 0
+
+    def result(final: bool) -> dict[str, Any]:
+        from sgdapp.recorder.dataset import INDEX_NAME, Dataset
+
+        ds = Dataset.open(log) if (log / INDEX_NAME).exists() else None
+        problems = [(p.file, p.message) for p in ds.validate()] if ds is not None and final else []
+        out = {"config": {**asdict(cfg), "ckpt": str(cfg.ckpt), "out": str(cfg.out)}, "finished": final,
+               "episodes_run": run, "faults": [{**asdict(r), "ok": r.ok} for r in records], "clean": clean,
+               "wall_s": time.monotonic() - t0, "load": [*load, os.getloadavg()[0]], "cpus": os.cpu_count(),
+               "mock": mock_line, "observer_priority": observer.priority, "session_start_failures": start_failures,
+               "dataset": {"episodes": len(ds.entries) if ds else 0,
+                           "complete": sum(e.complete for e in ds.entries) if ds else 0,
+                           "problems": problems, "validated": final}}
+        if progress is not None:
+            progress.write_text(json.dumps(out, indent=1, default=str))
+        return out
+
     try:
         for i, p in enumerate(plan):
+            if i:
+                result(False)
+            run = i
             if child is None:
                 child = start_child()
             print(f"episode {i + 1}/{cfg.episodes}: {p.kind + ' at step ' + str(p.at_step) if p else 'no fault'}",
@@ -739,7 +763,11 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
             trouble = "; " + "; ".join(rec.problems) if rec.problems else ""
             print(f"  {p.kind}: {rec.episode_error or '(process killed)'}; rest {rec.stop_s * 1e3:.0f} ms "
                   f"(bound {rec.bound_s * 1e3:.0f}); {rec.reason}{trouble}", flush=True)
-        load.append(os.getloadavg()[0])
+        run = len(plan)
+    except KeyboardInterrupt:
+        print(f"interrupted after {run} of {len(plan)} episodes", flush=True)
+        if records and records[-1].episode == run:
+            records.pop()  # the fault being handled when interrupted: not measured to the end
     finally:
         if child is not None:
             child.close()
@@ -754,16 +782,7 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     if observer.error:
         for rec in records:
             rec.problems.append(f"observer: {observer.error}")
-    from sgdapp.recorder.dataset import Dataset
-
-    ds = Dataset.open(log)
-    final = ds.validate()
-    return {"config": {**asdict(cfg), "ckpt": str(cfg.ckpt), "out": str(cfg.out)},
-            "faults": [{**asdict(r), "ok": r.ok} for r in records], "clean": clean,
-            "wall_s": time.monotonic() - t0, "load": load, "cpus": os.cpu_count(), "mock": mock_line,
-            "observer_priority": observer.priority, "session_start_failures": start_failures,
-            "dataset": {"episodes": len(ds.entries), "complete": sum(e.complete for e in ds.entries),
-                        "problems": [(p.file, p.message) for p in final]}}
+    return result(True)
 
 
 def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
@@ -789,6 +808,9 @@ def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
     clean = result["clean"]
     ds = result["dataset"]
     lines.append("")
+    if not result.get("finished", True):
+        lines.append(f"PARTIAL: {result['episodes_run']} of {result['config']['episodes']} episodes run; the final "
+                     "dataset validation did not run")
     lines.append(f"{len(faults)} faults in {len(faults) + clean['episodes']} episodes; {clean['episodes']} without a "
                  f"fault ({clean['steps']} steps), {len(clean['errors'])} of them ended on an error"
                  f"{': ' + '; '.join(clean['errors'][:5]) if clean['errors'] else ''}")
@@ -818,12 +840,21 @@ def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
         if r["clear_refusal"]:
             lines.append(f"  camera_stall, recovery while still stalled: {r['clear_refusal'][:160]}")
             break
-    ok = ok and not clean["errors"] and not ds["problems"]
+    ok = ok and not clean["errors"] and not ds["problems"] and result.get("finished", True)
     return lines, ok
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["summarise"] and len(argv) == 2:  # the table of a soak's JSON (one still running, too)
+        result = json.loads(Path(argv[1]).read_text())
+        lines, ok = summarise(result)
+        print("\n".join(lines))
+        return 0 if ok else 1
     if argv[:1] == ["child"]:
         cp = argparse.ArgumentParser(prog="fault_soak.py child")
         cp.add_argument("--ckpt", type=Path, required=True)
@@ -847,7 +878,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mock-realtime", action="store_true", help="leave the mock at normal priority")
     ap.add_argument("--width", type=int, default=96)
     ap.add_argument("--height", type=int, default=72)
-    ap.add_argument("--json", type=Path, default=None, help="write every record here (default OUT/fault_soak.json)")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="write every record here, after every episode too (default OUT/fault_soak.json)")
     args = ap.parse_args(argv)
     kinds = tuple(k for k in args.kinds.split(",") if k)
     if not kinds or set(kinds) - set(KINDS):
@@ -858,9 +890,9 @@ def main(argv: list[str] | None = None) -> int:
                      seed=args.seed, max_steps=args.max_steps, every_kind=args.every_kind, kinds=kinds,
                      unlock_delay=args.unlock_delay, mock_realtime=not args.no_mock_realtime, width=args.width,
                      height=args.height)
-    result = run_soak(cfg)
+    signal.signal(signal.SIGTERM, _interrupt)
+    result = run_soak(cfg, progress=args.json or args.out / "fault_soak.json")
     lines, ok = summarise(result)
-    (args.json or args.out / "fault_soak.json").write_text(json.dumps(result, indent=1, default=str))
     print()
     print(f"fault soak: {args.episodes} episodes, fault rate {args.fault_rate:g}, seed {args.seed}, "
           f"{args.max_steps} steps each")
