@@ -405,7 +405,7 @@ class Child:
                                      start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.events: queue.Queue[dict[str, Any] | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
-        ready = self.wait("ready", timeout=180.0)
+        ready = self.wait("ready", timeout=600.0)  # minutes on a loaded machine (torch, MuJoCo, the servo process)
         if ready is None:
             if self.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
