@@ -70,6 +70,7 @@ CAMERA_TIMEOUT = 2.0  # s, RigEnv's camera deadline
 MARGIN = 0.05  # s: the controller's side (a few cycles, the observer's clock)
 APP_MARGIN = 0.15  # s: where the app must notice the fault itself (a loaded machine's scheduling)
 PREFIX = "@@ "  # the child's protocol lines on stdout
+INJECT_DELAY = 0.06  # s after the faulted step began: its motion is under way (the servo process runs it)
 
 
 def bound(kind: str, v: float) -> float:
@@ -695,6 +696,7 @@ def run_soak(cfg: SoakConfig, progress: Path | None = None) -> dict[str, Any]:
             if pending_next is not None:  # the episode after a fault ran until this one's fault
                 pending_next.next_ok = True
                 pending_next = None
+            time.sleep(INJECT_DELAY)
             t_sent = time.monotonic()
             inject(p.kind, child, fault_port, ports.dashboard, observer, kills)
             # The fault took effect by the time the mock answered; the request's own latency (a starved
