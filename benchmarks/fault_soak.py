@@ -371,6 +371,11 @@ class Observer:
         between samples up to then (the stop time is an upper bound by at most that much)."""
         c0 = self.ctrl(t_fault)
         window = self._window(c0, c0 + (t_end - t_fault))
+        before = self._window(c0 - 0.05, c0)
+        if before and before[-1][1] < REST_QD and window and all(v < REST_QD for _, v in window):
+            # At rest at the fault and in every sample after it: 0, whatever hole followed.
+            times = [before[-1][0]] + [ts for ts, _ in window]
+            return 0.0, float(np.max(np.diff(times)))
         last_moving = c0
         for ts, v in window:
             if v >= REST_QD:
@@ -790,9 +795,9 @@ def run_soak(cfg: SoakConfig, progress: Path | None = None) -> dict[str, Any]:
 def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
     """The table's lines, and whether every assertion held."""
     faults = result["faults"]
-    lines = [f"{'fault':<16} {'n':>3} {'at rest':>8} {'worst stop':>11} {'bound':>8} {'earlier ok':>11} "
+    lines = [f"{'fault':<16} {'n':>3} {'v med':>6} {'at rest':>8} {'worst stop':>11} {'bound':>8} {'earlier ok':>11} "
              f"{'index ok':>9} {'recovered':>10} {'next ok':>8}",
-             "-" * 92]
+             "-" * 99]
     ok = True
     for kind in result["config"]["kinds"]:
         rs = [r for r in faults if r["kind"] == kind]
@@ -800,7 +805,8 @@ def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
             continue
         worst = max(rs, key=lambda r: r["stop_s"] - r["bound_s"])
         nexts = [r for r in rs if r["next_ok"] is not None]
-        lines.append(f"{kind:<16} {len(rs):>3} {sum(r['at_rest'] for r in rs):>4}/{len(rs):<3} "
+        v_med = float(np.median([r["speed"] for r in rs]))
+        lines.append(f"{kind:<16} {len(rs):>3} {v_med:>6.2f} {sum(r['at_rest'] for r in rs):>4}/{len(rs):<3} "
                      f"{worst['stop_s'] * 1e3:>8.0f} ms {worst['bound_s'] * 1e3:>5.0f} ms "
                      f"{sum(r['earlier_intact'] for r in rs):>7}/{len(rs):<3} "
                      f"{sum(r['index_valid'] for r in rs):>5}/{len(rs):<3} "
@@ -823,6 +829,8 @@ def summarise(result: dict[str, Any]) -> tuple[list[str], bool]:
     lines.append(f"wall {result['wall_s'] / 60:.1f} min, {result['cpus']} CPUs, load "
                  f"{result['load'][0]:.1f}-{result['load'][-1]:.1f}; observer {result.get('observer_priority', '?')}; "
                  f"{result.get('mock', '')[:160]}")
+    lines.append("v med: the fastest joint's median speed at the fault, rad/s; worst stop: the fault to rest "
+                 "(|qd| < 1e-3 rad/s on every joint, and staying so) with the largest excess over its bound")
     lines.append("bounds: " + "; ".join(f"{k} {v}" for k, v in BOUNDS.items() if k in result["config"]["kinds"]))
     for r in faults:
         if not r["ok"]:
