@@ -153,7 +153,8 @@ class DeploySession:
                     self._handle(cmd, arg)
                 except Exception as exc:  # keep the session alive and say what happened
                     log.exception("deploy command %s failed", cmd)
-                    self.last_fault = exc
+                    if cmd != "recover":  # a refused recovery leaves the fault it was for to recover from
+                        self.last_fault = exc
                     self.rig.robot.stop()
                     self._publish(mode="error", message=f"{type(exc).__name__}: {exc}", **self._fault(exc))
         finally:
