@@ -742,7 +742,7 @@ def run_soak(cfg: SoakConfig, progress: Path | None = None) -> dict[str, Any]:
             except RuntimeError as exc:
                 rec.problems.append(str(exc))
             rec.at_rest = rec.stop_s <= rec.bound_s
-            rec.trace = observer.trace(t_fault)
+            rec.trace = observer.trace(t_fault, seconds=max(0.6, min(rec.stop_s, 5.0) + 0.2))  # past the rest
             check_dataset(log, known, rec, killed)
             if child is not None and ev is not None:
                 if p.kind == "camera_stall":
