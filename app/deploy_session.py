@@ -43,6 +43,8 @@ class DeploySnapshot:
     message: str = ""
     robot_status: str = ""
     recovery: tuple[str, ...] = ()
+    """After a fault the session can recover from (`recover`): the steps, the operator's first."""
+    fault_title: str = ""  # what that fault was, in two words ("Protective stop", "Gripper fault", ...)
     policy_ms: float = 0.0
     logged: list[Path] = field(default_factory=list)
 
@@ -81,6 +83,8 @@ class DeploySession:
         self.results: list[RolloutResult] = []
         self.log = Dataset.create(options.log_dir) if options.log_dir is not None else None
         self._segmenter: Any = None  # the click segmenter, made on first use
+        self.last_fault: BaseException | None = None
+        """What ended the last episode or command early (None after a clean one or a recovery)."""
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> DeploySession:
@@ -94,6 +98,8 @@ class DeploySession:
         self._commands.put(("quit", None))
         if self._thread is not None:
             self._thread.join(timeout)
+        else:  # run in the caller's thread (headless): free the camera there
+            self.env.release_camera()
         self._publish(mode="closed")
 
     @property
@@ -118,7 +124,7 @@ class DeploySession:
         self.env.halt()
 
     def recover(self) -> None:
-        """Protective stop recovery on the real arm (the driver's unlock-and-restart sequence)."""
+        """Recover from the fault that ended the last episode (see `recover_from`)."""
         self._commands.put(("recover", None))
 
     def segment(self, obs: Observation, points: list) -> np.ndarray:
@@ -147,17 +153,37 @@ class DeploySession:
                     self._handle(cmd, arg)
                 except Exception as exc:  # keep the session alive and say what happened
                     log.exception("deploy command %s failed", cmd)
+                    if cmd != "recover":  # a refused recovery leaves the fault it was for to recover from
+                        self.last_fault = exc
                     self.rig.robot.stop()
                     self._publish(mode="error", message=f"{type(exc).__name__}: {exc}", **self._fault(exc))
         finally:
-            release = getattr(self.rig.camera, "release", None)
-            if release is not None:
-                release()
+            self.env.release_camera()
 
     @staticmethod
     def _fault(exc: BaseException | None) -> dict[str, Any]:
+        """The snapshot's fields for a fault `recover` can deal with (empty for the others)."""
         if isinstance(exc, ProtectiveStopError):
-            return {"recovery": tuple(exc.recovery), "robot_status": "PROTECTIVE STOP"}
+            return {"recovery": tuple(exc.recovery), "robot_status": "PROTECTIVE STOP",
+                    "fault_title": "Protective stop"}
+        from sgdapp.drivers.camera_watchdog import CameraStallError
+        from sgdapp.drivers.robotiq import GripperError
+        from sgdapp.drivers.ur5e.robot import ControlProgramError
+        from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
+
+        steps = {
+            GripperError: ("Gripper fault", ("Check the gripper: an obstruction, its cable, the URCap.",
+                                             "The app resets the gripper (deactivate, reactivate).")),
+            RTDEConnectionError: ("Connection lost", ("Check the network between this computer and the controller.",
+                                                      "The app reconnects and restarts its control program.")),
+            ControlProgramError: ("Control program stopped", ("Check why it stopped (pendant, dashboard, a halt).",
+                                                              "The app restarts its control program.")),
+            CameraStallError: ("Camera stalled", ("Check the camera's cable and driver.",
+                                                  "The app waits for a fresh frame.")),
+        }
+        for cls, (title, recovery) in steps.items():
+            if isinstance(exc, cls):
+                return {"recovery": recovery, "fault_title": title}
         return {}
 
     def _handle(self, cmd: str, arg: Any) -> None:
@@ -166,19 +192,66 @@ class DeploySession:
                 self.seed = int(arg)
             obs = self.env.reset(self.seed)
             self._publish(mode="mask", obs=obs, labels=None, step=0, seed=self.seed, result=None, recovery=(),
+                          fault_title="",
                           robot_status=self._robot_status(),
                           message="click the task objects (enter accepts)" if self.options.mask == "click"
                           else "oracle mask: enter starts")
         elif cmd == "run":
             self._run_episode(arg)
         elif cmd == "recover":
-            robot = self.rig.robot
+            done = self.recover_from(arg if arg is not None else self.last_fault)
+            self.last_fault = None
+            self._publish(mode="done", recovery=(), fault_title="", robot_status=self._robot_status(),
+                          message=f"{done}; n starts a new episode")
+
+    def recover_from(self, fault: BaseException | None) -> str:
+        """Bring the rig back after `fault` ended an episode; returns what was done, in words.
+
+        Raises an `SgdappError` whose message says why not where this cannot be done from the app
+        (an emergency stop, a camera that stays stalled, a gripper whose fault a reset does not clear).
+        Run it only once the cause has been looked at: a protective stop is unlocked, as the pendant
+        would after the operator's check.
+        """
+        from sgdapp.drivers.camera_watchdog import CameraStallError
+        from sgdapp.drivers.interfaces import RobotError
+        from sgdapp.drivers.robotiq import GripperError
+        from sgdapp.drivers.ur5e.robot import ControlProgramError
+        from sgdapp.drivers.ur5e.rtde_client import RTDEConnectionError
+        from sgdapp.drivers.ur5e.servo_process import ServoProcessError
+
+        robot: Any = self.rig.robot
+
+        def need(method: str, what: str) -> Any:
+            fn = getattr(robot, method, None)
+            if fn is None:
+                raise RobotError(f"cannot recover from {what}: this robot has no {method}")
+            return fn
+
+        if fault is None:
+            return "nothing to recover"
+        if isinstance(fault, ProtectiveStopError):
             if not isinstance(robot, ProtectiveStopRecovery):
-                self._publish(message="this robot has no protective-stop recovery (the stand-in never stops)")
-                return
+                raise RobotError("this robot has no protective-stop recovery (the stand-in never stops)")
             robot.recover_protective_stop()
-            self._publish(mode="done", recovery=(), robot_status=self._robot_status(),
-                          message="protective stop cleared, program restarted; n starts a new episode")
+            return "protective stop cleared, program restarted"
+        if isinstance(fault, GripperError):
+            need("recover_gripper", "a gripper fault")()
+            return "gripper reset"
+        if isinstance(fault, ServoProcessError):
+            raise RobotError(f"cannot recover here: {fault}; restart sgdapp deploy")
+        if isinstance(fault, RTDEConnectionError):
+            need("reconnect", "a lost connection")()
+            return "reconnected to the controller, program restarted"
+        if isinstance(fault, ControlProgramError):
+            need("start_program", "a stopped program")()
+            return "control program restarted"
+        if isinstance(fault, CameraStallError):
+            self.env.observe()  # raises CameraStallError again while no frame comes
+            return "the camera delivers frames again"
+        if isinstance(fault, RobotError) and "emergency stop" in str(fault):
+            raise RobotError("cannot recover from an emergency stop here: release it on the pendant, power on "
+                             "and release the brakes, then restart sgdapp deploy")
+        return "nothing to recover"
 
     def _robot_status(self) -> str:
         dash = getattr(self.rig.robot, "dashboard", None)
@@ -219,12 +292,13 @@ class DeploySession:
                     self._publish(logged=[*self.snapshot.logged, entry.path])
         assert result is not None  # the rollout returned: only an exception leaves it unset
         self.results.append(result)
+        self.last_fault = result.fault
         fault = self._fault(result.fault)
         verdict = "success" if result.success else ("stopped" if self.halted.is_set() else "failed")
         self._publish(mode="error" if fault else "done", result=result, episode=len(self.results),
                       policy_ms=float(np.median(result.policy_ms)) if result.policy_ms else 0.0,
-                      robot_status=self._robot_status() if not fault else fault["robot_status"],
-                      recovery=fault.get("recovery", ()),
+                      robot_status=fault.get("robot_status") or self._robot_status(),
+                      recovery=fault.get("recovery", ()), fault_title=fault.get("fault_title", ""),
                       message=f"episode {len(self.results)}: {verdict} after {result.steps} steps"
                               f"{' (' + result.error + ')' if result.error else ''}; n: next scene, escape: quit")
         self.seed += 1
@@ -248,7 +322,13 @@ class DeploySession:
             if writer is not None:
                 log_target(writer, rec, view_log)
 
-        result = run_episode(self.env, self.policy, labeler, self.env.observe(),
+        try:
+            first = self.env.observe()
+        except Exception as exc:  # a stalled camera, a lost state stream: the episode ends before its first step
+            self.env.end_episode(exc)
+            return RolloutResult(success=False, steps=0, steps_to_success=None, error=f"{type(exc).__name__}: {exc}",
+                                 fault=exc)
+        result = run_episode(self.env, self.policy, labeler, first,
                              EpisodeSettings(max_steps=opts.max_steps, extra_steps=opts.extra_steps),
                              on_step=on_step, should_stop=self.halted.is_set, after_step=after_step)
         if self.halted.is_set() and (result.error is None or isinstance(result.fault, HaltedError)):
