@@ -283,7 +283,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(trained):
     pa, pb = a.predict(hist), b.predict(hist)
     np.testing.assert_array_equal(pa, pb)
     assert pa.shape == (4, 4)
-    assert a.act(hist).shape == (3, 4)
+    assert a.act(hist).shape == (a.cfg.n_action_steps, 4) and a.cfg.n_action_steps == 1  # replans every step
     a.reset()
     np.testing.assert_array_equal(a.predict(hist), pa)  # reset restarts the noise sequence
     # the saved EMA weights are exactly what the model holds after loading

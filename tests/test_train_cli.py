@@ -72,7 +72,7 @@ def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path, capsy
         a = ep.load_arrays()
     obs = {"depth": a.depth[0], "labels": a.labels[0], "K": a.K, "T_base_camera": a.T_base_camera[0], "h": a.h[0]}
     chunk = policy.act([obs])
-    assert chunk.shape == (3, 4) and np.all(np.isfinite(chunk))
+    assert chunk.shape == (policy.cfg.n_action_steps, 4) and np.all(np.isfinite(chunk))
     # the second run reuses the cache and continues from step 4
     assert main([*args[:5], "6", *args[6:], "--resume"]) == 0
     out = capsys.readouterr().out
