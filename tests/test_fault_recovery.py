@@ -32,6 +32,7 @@ from sgdapp.drivers.ur5e.servo_process import ProcessRobot, ServoProcessConfig
 from sgdapp.drivers.ur5e.urscript import ProgramConfig, ProgramState
 
 pytestmark = pytest.mark.timeout(120)
+
 REGS = ProgramConfig().registers
 
 
@@ -40,14 +41,6 @@ def mock():
     m = MockURController(KinematicArm(), MockConfig(ports=MockPorts.ephemeral(), powered=True)).start()
     yield m
     m.close()
-
-
-def _hog(seconds: float) -> None:
-    end = time.monotonic() + seconds
-    x = 0
-    while time.monotonic() < end:
-        for _ in range(1000):
-            x += 1
 
 
 class _NoCamera:
