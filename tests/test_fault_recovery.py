@@ -30,6 +30,7 @@ from sgdapp.drivers.ur5e.robot import UR5eConfig
 from sgdapp.drivers.ur5e.rtde_client import RTDEClient, RTDEConfig
 from sgdapp.drivers.ur5e.servo_process import ProcessRobot, ServoProcessConfig
 from sgdapp.drivers.ur5e.urscript import ProgramConfig, ProgramState
+from test_servo_process import motion_only_env
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -42,15 +43,6 @@ def mock():
     yield m
     m.close()
 
-
-class _NoCamera:
-    info = CameraInfo(8, 6, np.eye(3), np.eye(4))
-
-    def read(self) -> CameraFrame:
-        raise AssertionError("not read here")
-
-    def close(self) -> None:
-        pass
 
 
 def test_the_fault_port_faults_the_gripper(mock: MockURController) -> None:
@@ -74,9 +66,7 @@ def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(t
     observer = RTDEClient(RTDEConfig(port=ports.rtde, extra_outputs=(f"output_int_register_{REGS.state}",)))
     observer.connect()
     observer.start()
-    rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
-    env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())  # the kinematic arm starts off the stand-in's table
-    env.observe = lambda: None  # type: ignore[method-assign]  # no camera here: only the motion matters
+    env = motion_only_env(robot)
     errors: list[BaseException] = []
     busy = threading.Event()
 
@@ -125,7 +115,7 @@ def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(t
         with pytest.raises(GripperFaultError, match="persists after a reset"):
             robot.recover_gripper()
     finally:
-        rig.close()
+        env.rig.close()
         observer.close()
 
 

@@ -352,18 +352,25 @@ class _NoCamera:
         pass
 
 
+def motion_only_env(robot):
+    """A RigEnv on `robot` with no camera (only the motion is under test) and the servo thread."""
+    from sgdapp.app.hardware import Rig
+    from sgdapp.app.rig_env import RigEnv
+
+    rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
+    env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())  # the kinematic arm starts off the stand-in's table
+    env.observe = lambda: None  # type: ignore[method-assign]
+    return env
+
+
 def test_the_stop_key_stops_the_arm_at_once_while_the_loop_is_busy(mock: MockURController) -> None:
     """A servo thread saw the halt at its next cycle; the servo process must be told at once, not
     when the 10 Hz loop, busy with inference, next waits for cycles."""
     import threading
 
-    from sgdapp.app.hardware import Rig
-    from sgdapp.app.rig_env import RigEnv
 
     robot = _process_robot(mock.ports)
-    rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
-    env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())  # the kinematic arm starts off the stand-in's table
-    env.observe = lambda: None  # type: ignore[method-assign]  # no camera here: only the motion matters
+    env = motion_only_env(robot)
     errors: list[BaseException] = []
     busy = threading.Event()
 
@@ -398,7 +405,7 @@ def test_the_stop_key_stops_the_arm_at_once_while_the_loop_is_busy(mock: MockURC
         assert not errors, errors
         assert rest_since - t_halt < 0.3
     finally:
-        rig.close()
+        env.rig.close()
 
 
 def _trajectory_time(config: StreamerConfig, start: np.ndarray, goal: np.ndarray) -> float:
@@ -472,16 +479,12 @@ def test_jogs_pressed_across_steps_are_carried_out_in_full(mock: MockURControlle
     actions sum. At a real arm's stream limits 1 cm takes about 0.3 s, three steps; applied to the
     measured TCP, each later action (zeros included) retargeted the stream to where the arm had got
     so far and cut the rest of the earlier jogs off (about 1 cm instead of 2 in x)."""
-    from sgdapp.app.hardware import Rig
-    from sgdapp.app.rig_env import RigEnv
     from sgdapp.drivers.ur5e.robot import UR5eRobot
 
     # The motion is under test, not the watchdog: allow this loaded test process's servo thread 1 s.
     cfg = UR5eConfig.for_ports(mock.ports, power_on=True, program=ProgramConfig(watchdog=1.0))
     robot = ProcessRobot(ServoProcessConfig(robot=cfg)) if servo == "process" else UR5eRobot(cfg)
-    rig = Rig(robot=robot, camera=_NoCamera(), kind="ur5e")  # type: ignore[arg-type]
-    env = RigEnv(rig, servo_thread=True, box=WorkspaceBox())
-    env.observe = lambda: None  # type: ignore[method-assign]  # no camera here: only the motion matters
+    env = motion_only_env(robot)
     try:
         start = robot.state().tcp[:3, 3].copy()
         presses = [(0.01, 0.0), (0.01, 0.0), (0.0, 0.01)] + [(0.0, 0.0)] * 7  # 1 s in all
@@ -490,5 +493,5 @@ def test_jogs_pressed_across_steps_are_carried_out_in_full(mock: MockURControlle
         moved = robot.state().tcp[:3, 3] - start
         env.end_episode()
     finally:
-        rig.close()
+        env.rig.close()
     np.testing.assert_allclose(moved, [0.02, 0.0, 0.01], atol=1e-3)
