@@ -112,6 +112,9 @@ class _EpisodeSource:
     def step(self, action: Action) -> Observation:
         return self.inner.teleop_step(action)
 
+    def recorded_action(self, obs: Observation, action: Action) -> Action:
+        return self.inner.recorded_action(obs, action)
+
     def success(self) -> bool:
         return self.inner.success()
 
@@ -269,7 +272,7 @@ class RecordSession:
             obs = self.source.observe()
             mode = self.snapshot.mode
             self._publish(obs=obs, mode="error" if mode == "error" else "halted")
-        elif self.source.streamer.finished and not np.any(self.teleop.pending) and not self.teleop.sources:
+        elif self.source.motion_done and not np.any(self.teleop.pending) and not self.teleop.sources:
             if not self._holding:  # nothing to do: hold still and just watch
                 self.source.pause()
                 self._holding = True

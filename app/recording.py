@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from sgdapp.drivers.interfaces import Action, CameraInfo, Observation
 from sgdapp.recorder.dataset import Dataset, EpisodeEntry
@@ -31,6 +31,14 @@ class StepSource(Protocol):
     def step(self, action: Action) -> Observation: ...
 
     def success(self) -> bool: ...
+
+
+@runtime_checkable
+class RelabellingSource(Protocol):
+    """A source whose executed motion differs from the operator's action (jogs add to the stream's
+    target): it says what to record so that the label means what a policy's action means."""
+
+    def recorded_action(self, obs: Observation, action: Action) -> Action: ...
 
 
 class Operator(Protocol):
@@ -73,7 +81,8 @@ def record_episode(ds: Dataset, source: StepSource, operator: Operator, info: Ep
             operator.reset()
         while not source.done:
             action = operator.act(obs)
-            writer.write(obs, action, qd=None if qd is None else qd())
+            label = source.recorded_action(obs, action) if isinstance(source, RelabellingSource) else action
+            writer.write(obs, label, qd=None if qd is None else qd())
             if on_frame is not None:
                 on_frame(ep_id, frame, obs)
             frame += 1

@@ -39,6 +39,7 @@ from sgdapp.drivers.motion import (
     actions_to_targets,
     stream_chunk,
     stream_joint_move,
+    tool_yaw,
 )
 from sgdapp.drivers.servo_loop import ServoStream, StreamingRobot, open_servo_stream
 from sgdapp.sim.workspace import sim_streamer_config
@@ -215,17 +216,48 @@ class RigEnv:
         if not jog:
             self._loop.execute(action, step_s)
             return
-        target = self.streamer.target
-        goal = actions_to_targets(target[:3], [action], self.streamer.config, target[3])[0]
+        goal = self.jog_goal(action)
         self._loop.set_target(goal[:3], goal[3])
         self.robot.set_gripper(float(np.clip(action.gripper, 0.0, 1.0)))
         self._loop.wait_cycles(max(1, round(step_s / self.streamer.config.period)))
+
+    def jog_goal(self, action: Action) -> np.ndarray:
+        """Where an operator's jog sends the stream: (x, y, z, yaw), the press added to the stream's
+        own target (clipped and clamped as every target is)."""
+        target = self.streamer.target
+        return actions_to_targets(target[:3], [action], self.streamer.config, target[3])[0]
+
+    def recorded_action(self, obs: Observation, action: Action) -> Action:
+        """The action a demo records for a jog, seen at `obs`: the jog's goal minus the measured TCP.
+
+        A jog moves the stream's target, and a 1 cm press takes a real arm some 0.3 s (several
+        10 Hz steps) to carry out; a policy's delta, by contrast, applies to the TCP as measured
+        (`step_goal`). Recording the press itself would label the steps the arm is still moving
+        through as zero, and a policy trained on them would stop short; goal minus measured is
+        the delta that, executed as a policy's is, sends the arm where the operator sent it.
+        Yaw accumulates on the stream's target in both paths, so it keeps the press."""
+        goal = self.jog_goal(action)
+        delta = goal[:3] - np.asarray(obs.tcp, dtype=np.float64)[:3, 3]
+        return Action(delta_xyz=delta, gripper=action.gripper, delta_yaw=action.delta_yaw, source=action.source)
 
     def _end_stream(self) -> None:
         """End the servo thread, if one runs (the arm keeps its last target until told otherwise)."""
         loop, self._loop = self._loop, None
         if loop is not None:
             loop.close()
+
+    @property
+    def motion_done(self) -> bool:
+        """Whether the arm has carried out its last target and is at rest. The app's own streamer
+        knows when it runs the trajectory (the stand-in, the servo thread); a servo process plans in
+        its own process, so there the arm's measured pose and speed say it."""
+        if self._loop is None or not isinstance(self.rig.robot, StreamingRobot):
+            return self.streamer.finished
+        state = self.rig.robot.state()
+        goal = self.streamer.target
+        off = float(np.linalg.norm(state.tcp[:3, 3] - goal[:3]))
+        turn = abs((tool_yaw(state.tcp) - goal[3] + np.pi) % (2 * np.pi) - np.pi)
+        return off < 1e-3 and turn < 2e-3 and float(np.max(np.abs(state.qd))) < 1e-2
 
     @property
     def done(self) -> bool:

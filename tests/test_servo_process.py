@@ -495,3 +495,29 @@ def test_jogs_pressed_across_steps_are_carried_out_in_full(mock: MockURControlle
     finally:
         env.rig.close()
     np.testing.assert_allclose(moved, [0.02, 0.0, 0.01], atol=1e-3)
+
+
+@pytest.mark.parametrize("servo", ["process", "thread"])
+def test_a_finished_jog_is_seen_as_done(mock: MockURController, servo: str) -> None:
+    """The record screen holds the arm still (and stops streaming) once a jog is carried out. With
+    the servo process the app's own streamer never runs the trajectory, so it never said it had
+    finished, and an idle record screen streamed zero jogs for ever."""
+    from sgdapp.drivers.ur5e.robot import UR5eRobot
+
+    cfg = UR5eConfig.for_ports(mock.ports, power_on=True, program=ProgramConfig(watchdog=1.0))
+    robot = ProcessRobot(ServoProcessConfig(robot=cfg)) if servo == "process" else UR5eRobot(cfg)
+    env = motion_only_env(robot)
+    try:
+        env.idle(Action(np.array([0.01, 0.0, 0.0]), 0.0))
+        assert not env.motion_done  # 1 cm takes a few hundred ms at the stream's limits
+        t0 = time.monotonic()
+        while not env.motion_done and time.monotonic() - t0 < 5.0:
+            env.idle(Action(np.zeros(3), 0.0))
+        settled = time.monotonic() - t0
+        assert env.motion_done, "the jog never finished"
+        reached = robot.state().tcp[:3, 3] - env.streamer.target[:3]
+        env.end_episode()
+    finally:
+        env.rig.close()
+    assert settled < 3.0, settled
+    assert np.linalg.norm(reached) < 1e-3

@@ -52,7 +52,16 @@ async def test_keys_record_jog_and_mark(session, tmp_path):
     with EpisodeReader(last.path) as ep:
         arrays = ep.load_arrays(labels=False)
     acts = np.asarray(arrays.action)
-    assert acts[:, 0].sum() == pytest.approx(0.04, abs=1e-6)  # the four key presses, nothing more
+    # Each label is the jog's goal minus the TCP measured at that frame, so a policy's delta on the
+    # measured TCP (how deploy executes it) goes where the operator's presses sent the arm: the goals
+    # rise by the four presses, 4 cm in x, and never go past them; every other axis stays put.
+    goals = arrays.tcp[:, :3, 3] + acts[:, :3]
+    assert goals[-1, 0] - goals[0, 0] == pytest.approx(0.04, abs=1e-3)
+    assert np.all(np.diff(goals[:, 0]) > -1e-3) and goals[:, 0].max() - goals[0, 0] < 0.04 + 1e-3
+    np.testing.assert_allclose(goals[:, 1:] - goals[0, 1:], 0.0, atol=1e-3)
+    # While the arm catches up with a press, the label is what is left of it, not zero.
+    moving = np.flatnonzero(np.abs(np.diff(arrays.tcp[:, 0, 3])) > 1e-3)
+    assert np.all(np.abs(acts[moving, 0]) > 1e-3)
     assert acts[-1, 3] == 1.0  # gripper closed by g
     assert ep.metadata["teleop"] == "keyboard" and ep.metadata["task"] == "pick-place"
 
