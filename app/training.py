@@ -62,17 +62,32 @@ def clean_actions(arrays: dict[str, Any], where: str) -> dict[str, Any]:
     return arrays
 
 
-def load_episode(entry) -> dict[str, Any]:
-    """One episode's arrays (no colour) as the dict that policy.data expects."""
-    from sgdapp.recorder.reader import EpisodeReader
+def load_episode(entry, skip_damaged: bool = False, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """One episode's arrays (no colour) as the dicts that policy.data expects: one per run of
+    consecutive frames, so a training sample never spans frames that were not neighbours (one
+    for a sound episode; more where damage, or a repair of it, took frames out). Damaged frames
+    are an error unless `skip_damaged`, which leaves them out with a warning."""
+    from sgdapp.recorder.reader import EpisodeReader, frame_ranges
 
     try:
-        with EpisodeReader(entry.path) as ep:
+        with EpisodeReader(entry.path, damaged="skip" if skip_damaged else "error") as ep:
+            if ep.unrepaired_lost_frames:
+                log(f"warning: {ep.damage_text()}; training on the other {len(ep)} frames")
             arr = ep.load_arrays(rgb=False)
+            segments = ep.segments()
+            lost = ep.lost_frames
     except Exception as exc:  # the reader raises its own error types for broken files
         raise CliError(f"cannot read episode {entry.id} ({entry.path}): {exc}") from exc
     arrays = {f.name: getattr(arr, f.name) for f in dataclasses.fields(arr)}
-    return clean_actions(arrays, f"episode {entry.id}")
+    if len(segments) > 1:
+        log(f"episode {entry.id}: frames {frame_ranges(lost)} are missing; its {len(segments)} runs "
+            "of frames are trained on apart")
+    T = len(arr)
+    out = []
+    for a, b in segments:
+        part = {k: (v[a:b] if isinstance(v, np.ndarray) and k != "K" and len(v) == T else v) for k, v in arrays.items()}
+        out.append(clean_actions(part, f"episode {entry.id}" + (f", frames {a}-{b - 1}" if len(segments) > 1 else "")))
+    return out
 
 
 def count_objects(arrays: dict[str, Any], robot_label: int) -> int:
@@ -97,12 +112,15 @@ def prepare_frames(
     seed: int,
     log: Callable[[str], None] = print,
     n_objects: int | None = None,
+    skip_damaged: bool = False,
 ) -> Frames:
     """Frames for `entries`, from the on-disk cache or built (one episode in memory at a time).
 
-    Sets cfg.sgp.n_objects from the first episode's masks unless given.
+    Sets cfg.sgp.n_objects from the first episode's masks unless given. The cache is keyed by
+    the index's sha256 of each file, so clouds built from a file before it was damaged stay valid.
     """
-    first = load_episode(entries[0])
+    first_parts = load_episode(entries[0], skip_damaged, log)
+    first = first_parts[0]
     if n_objects is None:
         n_objects = count_objects(first, cfg.sgp.robot_label)
     cfg.sgp.n_objects = n_objects
@@ -112,17 +130,21 @@ def prepare_frames(
     key = cache_key(cfg.sgp, cfg.use_delta_yaw, seed, [f"{e.id}:{e.sha256}" for e in entries])
     path = Path(dataset) / CACHE_DIR / f"{key}.npz"
     frames = load_frames(path)
-    if frames is not None and frames.n_episodes == len(entries):
+    if frames is not None and frames.n_episodes >= len(entries):  # runs of frames: at least one each
         log(f"point clouds: cached ({path})")
         return frames
 
+    loaded = [1]  # episodes read so far (an episode may yield several runs of frames)
+
     def episodes() -> Iterator[dict[str, Any]]:
-        yield first
+        yield from first_parts
         for entry in entries[1:]:
-            yield load_episode(entry)
+            parts = load_episode(entry, skip_damaged, log)
+            loaded[0] += 1
+            yield from parts
 
     def progress(done: int, frames_done: int) -> None:
-        log(f"point clouds: episode {done}/{len(entries)} ({frames_done} frames)")
+        log(f"point clouds: episode {loaded[0]}/{len(entries)} ({frames_done} frames)")
 
     try:
         frames = build_frames(episodes(), cfg, seed=seed, progress=progress)

@@ -3,6 +3,7 @@
     python benchmarks/recorder.py                 # 640x480 @ 30 Hz for 60 s, then decode rates
     python benchmarks/recorder.py --seconds 10    # quicker
     python benchmarks/recorder.py --policy-view   # only: what the policy-view channels add to a rollout log
+    python benchmarks/recorder.py --read          # only: what checking chunk CRCs costs the reader
 
 The stand-in renders 640x480 at about 40 ms a frame on a 2-core CPU, slower than 30 Hz, so the
 source is a pool of frames the stand-in rendered beforehand while its scripted expert worked,
@@ -191,14 +192,43 @@ def print_policy_view_cost(rows: list[dict], n_points: int, width: int, height: 
               f"| {r['writer_cpu_ms_per_step']:.2f} | {r['dropped']} |")
 
 
-def decode_rate(path: Path, rgb: bool, repeats: int = 3) -> tuple[float, int]:
+def decode_rate(path: Path, rgb: bool, repeats: int = 3, verify_crc: bool = True) -> tuple[float, int]:
     rates = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        with EpisodeReader(path) as ep:
+        with EpisodeReader(path, verify_crc=verify_crc) as ep:
             arr = ep.load_arrays(rgb=rgb)
         rates.append(len(arr) / (time.perf_counter() - t0))
     return statistics.median(rates), len(arr)
+
+
+def read_cost(tmp: Path, task: str, repeats: int) -> int:
+    """What checking every chunk's CRC costs the reader: decode rates of one 320x240 stand-in
+    episode with the check and without it, interleaved, `repeats` times each."""
+    camera, pool = sim_pool(task, 320, 240, 100)
+    path = tmp / "read_320x240.mcap"
+    path.unlink(missing_ok=True)
+    with EpisodeWriter(path, EpisodeInfo(task=task, robot="sim", camera=camera, teleop="expert"),
+                       WriterConfig(block_when_full=True)) as w:
+        for k, (obs, act) in enumerate(pool):
+            w.write(replace(obs, t=0.1 * k), act)
+        w.close(success=True)
+    rates: dict[tuple[bool, bool], list[float]] = {}
+    for _ in range(repeats):
+        for rgb in (False, True):
+            for crc in (True, False):
+                rates.setdefault((rgb, crc), []).append(decode_rate(path, rgb, repeats=1, verify_crc=crc)[0])
+    print(f"| read, 320x240 stand-in episode, {len(pool)} frames, median of {repeats} | CRC checked fps | "
+          "unchecked fps | checked / unchecked |")
+    print("|---|---|---|---|")
+    worst = float("inf")
+    for rgb in (False, True):
+        on, off = statistics.median(rates[(rgb, True)]), statistics.median(rates[(rgb, False)])
+        worst = min(worst, on)
+        print(f"| {'with colour' if rgb else 'depth only (training)'} | {on:.0f} | {off:.0f} | {on / off:.3f} |")
+    la = os.getloadavg()
+    print(f"\nmachine: {os.cpu_count()} CPUs, load average {la[0]:.1f} (1 min) at the end")
+    return 0 if worst >= 300 else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,9 +250,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="only measure what the policy-view channels add to a rollout log (eval/deploy)")
     ap.add_argument("--policy-steps", type=int, default=200, help="steps of that rollout (the task's 20 s)")
     ap.add_argument("--policy-points", type=int, default=1024, help="points per cloud (the sgd preset's)")
+    ap.add_argument("--read", action="store_true", help="only: what the reader's CRC check costs its frames/s")
+    ap.add_argument("--repeats", type=int, default=7, help="with --read: runs per setting")
     args = ap.parse_args(argv)
     tmp = Path(args.out or tempfile.mkdtemp(prefix="sgdapp-bench-"))
     tmp.mkdir(parents=True, exist_ok=True)
+    if args.read:
+        return read_cost(tmp, args.task, args.repeats)
     if args.policy_view:  # the rollout's own resolution: eval's default 320x240
         rows = policy_view_cost(tmp, args.task, 320, 240, args.policy_steps, args.policy_points)
         print_policy_view_cost(rows, args.policy_points, 320, 240)

@@ -209,7 +209,7 @@ class Dataset:
                 problems.append(Problem(e.file, f"sha256 {digest[:12]}... differs from the index's "
                                                 f"{e.sha256[:12]}...", e.id))
             try:
-                with EpisodeReader(e.path, verify_crc=True) as ep:
+                with EpisodeReader(e.path) as ep:
                     if len(ep) != e.frames:
                         problems.append(Problem(e.file, f"has {len(ep)} frames, the index says {e.frames}", e.id))
                     for i in range(len(ep)):
@@ -337,34 +337,39 @@ class Dataset:
         return dest
 
     def repair(self) -> list[RepairResult]:
-        """Make every crash leftover usable; returns what was rewritten.
+        """Make every crash leftover and every damaged file usable; returns what was rewritten.
 
         A crash-cut file (no summary) is rewritten with one, keeping every intact chunk, and
-        indexed as incomplete. An unindexed file that is complete (the process died between
-        closing it and updating the index) is indexed as it is, unchanged. Each file is handled
-        on its own: an unreadable one is reported and skipped, not fatal to the others.
+        indexed as incomplete. An indexed file that `validate` rejects (its bytes no longer match
+        the index's sha256, or a chunk fails its CRC) is rewritten from every chunk that passes,
+        before and after the damage: if frames were lost, the entry becomes incomplete and its
+        note says which; if none were, it keeps its marks. An unindexed file that is complete
+        (the process died between closing it and updating the index) is indexed as it is,
+        unchanged. Each file is handled on its own: an unreadable one is reported and skipped,
+        not fatal to the others.
         """
         self._require_lock()
         results: list[RepairResult] = []
         errors: list[str] = []
-        todo: list[tuple[Path, bool]] = []  # (path, already complete)
+        todo: list[tuple[Path, bool, EpisodeEntry | None]] = []  # (path, needs a rewrite, its entry)
         for path in self.unindexed():
             try:
-                with EpisodeReader(path, verify_crc=True) as ep:
-                    todo.append((path, ep.complete))
+                with EpisodeReader(path, damaged="skip") as ep:
+                    todo.append((path, not ep.complete or bool(ep.unrepaired_lost_frames), None))
             except EpisodeError as exc:
                 errors.append(str(exc))
         for e in self.entries:
             if e.path.is_file():
                 try:
-                    with EpisodeReader(e.path) as ep:
-                        if not ep.complete:
-                            todo.append((e.path, False))
+                    with EpisodeReader(e.path, damaged="skip") as ep:
+                        broken = not ep.complete or bool(ep.unrepaired_lost_frames)
+                    if broken or sha256_of(e.path) != e.sha256:
+                        todo.append((e.path, True, e))
                 except EpisodeError as exc:
                     errors.append(str(exc))
-        for path, complete in todo:
+        for path, rewrite, old in todo:
             res = None
-            if not complete:
+            if rewrite:
                 try:
                     res = repair_episode(path, backup_dir=self.root / TRASH)
                 except EpisodeError as exc:
@@ -373,11 +378,18 @@ class Dataset:
             with EpisodeReader(path) as ep:
                 md = ep.metadata
                 frames, duration = len(ep), float(md["duration"])
+            if old is not None and res is not None:  # an indexed file: keep its marks, say what was lost
+                why = res.describe().split(": ", 1)[1]
+                note = f"{old.note}; repaired: {why}" if old.note else f"repaired: {why}"
+                entry = replace(self._entry_for(path, frames, duration, old.success, res.complete and old.complete,
+                                                old.dropped, old.task, old.seed, note), created=old.created)
+            else:
+                note = f"repaired: {res.problem}" if res else "indexed after a crash"
+                entry = self._entry_for(path, frames, duration, md.get("success"), bool(md.get("complete")),
+                                        int(md.get("dropped_frames") or 0), str(md.get("task", "")), md.get("seed"),
+                                        note)
             self.entries = [e for e in self.entries if e.path.resolve() != path.resolve()]
-            self.entries.append(self._entry_for(
-                path, frames, duration, md.get("success"), bool(md.get("complete")),
-                int(md.get("dropped_frames") or 0), str(md.get("task", "")), md.get("seed"),
-                f"repaired: {res.problem}" if res else "indexed after a crash"))
+            self.entries.append(entry)
             self._save()
             if res is not None:
                 results.append(res)

@@ -33,6 +33,10 @@ class McapFormatError(SgdappError, ValueError):
     """The file is not MCAP, or a record in it is malformed."""
 
 
+class _DamagedChunkError(McapFormatError):
+    """A chunk whose record framing is intact but whose content is not (CRC, compression)."""
+
+
 @dataclass(frozen=True)
 class MessageRef:
     channel_id: int
@@ -54,6 +58,15 @@ class ChunkRef:
     crc: int
 
 
+@dataclass(frozen=True)
+class Damage:
+    """Bytes the scan could not use: a chunk that fails its check, or a stretch it skipped."""
+
+    start: int  # file offset
+    end: int
+    reason: str
+
+
 @dataclass
 class Scan:
     """Everything found in a file, in file order, up to its last intact record."""
@@ -68,6 +81,8 @@ class Scan:
     complete: bool = False  # footer and closing magic present
     intact_bytes: int = 0  # file offset after the last intact record
     problem: str | None = None  # why the scan stopped early, when it did
+    damaged: list[Damage] = field(default_factory=list)
+    """Damage the scan stepped over (its messages are missing); empty in a sound file."""
 
     def topic_channels(self) -> dict[str, Channel]:
         return {c.topic: c for c in self.channels.values()}
@@ -94,9 +109,10 @@ def _small_record(cls, body: bytes):
 class McapFile:
     """An open MCAP file: the scan plus payload access with a small decompressed-chunk cache."""
 
-    def __init__(self, path: str | Path, cache_bytes: int = 256 << 20, verify_crc: bool | None = None) -> None:
-        """verify_crc: check each chunk's CRC; by default only for files without a footer
-        (crash-cut ones), where a torn chunk must not be mistaken for a good one."""
+    def __init__(self, path: str | Path, cache_bytes: int = 256 << 20, verify_crc: bool = True) -> None:
+        """verify_crc: check each chunk's CRC (the scan decompresses every chunk anyway, and the
+        check adds a few per cent to it; see benchmarks/recorder.py --read). A chunk that fails it
+        is stepped over and listed in `scan.damaged`, so a damaged byte never reads as data."""
         self.path = Path(path)
         try:
             self._fh = open(self.path, "rb")  # noqa: SIM115 - held open for the mmap; closed in close()
@@ -107,8 +123,6 @@ class McapFile:
         self._cache: OrderedDict[int, bytes] = OrderedDict()
         self._cache_bytes = cache_bytes
         self._cached = 0
-        if verify_crc is None:
-            verify_crc = not (size >= 2 * len(MAGIC) and self._mm[-len(MAGIC):] == MAGIC)
         self._verify_crc = verify_crc
         try:
             self.scan = self._scan()
@@ -160,23 +174,38 @@ class McapFile:
             raise McapFormatError(f"{self.path}: not an MCAP file (bad magic)")
         pos = len(MAGIC)
         s.intact_bytes = pos
+        resume: list[int] | None = None  # chunk offsets from the summary, read once if needed
         while pos < n:
             if pos + 9 > n:
-                s.problem = f"cut inside a record header at byte {pos}"
-                break
-            opcode, length = _REC.unpack_from(mm, pos)
-            body_start, body_end = pos + 9, pos + 9 + length
-            if body_end > n:
-                s.problem = f"cut inside a record (opcode 0x{opcode:02x}) at byte {pos}"
-                break
-            try:
-                done = self._record(s, opcode, body_start, body_end, pos)
-            except McapFormatError as exc:
-                s.problem = f"bad record at byte {pos}: {exc}"
-                break
-            except Exception as exc:  # a malformed small record
-                s.problem = f"bad record (opcode 0x{opcode:02x}) at byte {pos}: {exc}"
-                break
+                problem = f"cut inside a record header at byte {pos}"
+            else:
+                opcode, length = _REC.unpack_from(mm, pos)
+                body_start, body_end = pos + 9, pos + 9 + length
+                problem = None
+                if body_end > n:
+                    problem = f"cut inside a record (opcode 0x{opcode:02x}) at byte {pos}"
+                else:
+                    try:
+                        done = self._record(s, opcode, body_start, body_end, pos)
+                    except _DamagedChunkError as exc:  # framing intact: step over it, keep what follows
+                        s.damaged.append(Damage(pos, body_end, f"chunk at byte {pos}: {exc}"))
+                        done = False
+                    except McapFormatError as exc:
+                        problem = f"bad record at byte {pos}: {exc}"
+                    except Exception as exc:  # a malformed small record
+                        problem = f"bad record (opcode 0x{opcode:02x}) at byte {pos}: {exc}"
+            if problem is not None:
+                # A file with its footer was closed properly, so a broken record inside it is damage,
+                # not a crash: its summary says where the later chunks start.
+                if resume is None:
+                    resume = self._summary_chunk_offsets()
+                after = [o for o in resume if o > pos]
+                if not after:
+                    s.problem = problem
+                    break
+                s.damaged.append(Damage(pos, after[0], problem))
+                pos = after[0]
+                continue
             pos = body_end
             s.intact_bytes = pos
             if done:
@@ -187,6 +216,33 @@ class McapFile:
         if not s.complete and s.problem is None:
             s.problem = "file ends without a footer (recording was cut off)"
         return s
+
+    def _summary_chunk_offsets(self) -> list[int]:
+        """Chunk start offsets from the summary's chunk indexes, for a file that ends in a sound
+        footer and closing magic; [] otherwise (a crash-cut file has no summary)."""
+        mm, n = self._mm, len(self._mm)
+        foot = n - len(MAGIC) - 9 - 20
+        if foot < len(MAGIC) or mm[n - len(MAGIC):] != MAGIC:
+            return []
+        opcode, length = _REC.unpack_from(mm, foot)
+        if opcode != Opcode.FOOTER or length != 20:
+            return []
+        (summary_start,) = _U64.unpack_from(mm, foot + 9)
+        offsets: list[int] = []
+        pos = summary_start
+        if not len(MAGIC) <= pos < foot:
+            return []
+        while pos + 9 <= foot:
+            opcode, length = _REC.unpack_from(mm, pos)
+            end = pos + 9 + length
+            if end > foot:
+                break
+            if opcode == Opcode.CHUNK_INDEX and length >= 24:
+                (offset,) = _U64.unpack_from(mm, pos + 9 + 16)  # after message start and end times
+                if len(MAGIC) <= offset < summary_start:
+                    offsets.append(offset)
+            pos = end
+        return sorted(set(offsets))
 
     def _record(self, s: Scan, opcode: int, a: int, b: int, rec_pos: int) -> bool:
         mm = self._mm
@@ -204,7 +260,12 @@ class McapFile:
         elif opcode == Opcode.METADATA:
             s.metadata.append(_small_record(Metadata, bytes(mm[a:b])))
         elif opcode == Opcode.CHUNK:
-            self._chunk(s, a, b, rec_pos)
+            try:
+                self._chunk(s, a, b, rec_pos)
+            except _DamagedChunkError:
+                raise
+            except Exception as exc:  # a damaged chunk header (its compression name, its lengths)
+                raise _DamagedChunkError(f"malformed ({exc})") from exc
         elif opcode == Opcode.FOOTER:
             _small_record(Footer, bytes(mm[a:b]))
             return True
@@ -221,23 +282,28 @@ class McapFile:
         (rlen,) = _U64.unpack_from(mm, p)
         p += 8
         if p + rlen > b:
-            raise McapFormatError("chunk records overrun the chunk")
+            raise _DamagedChunkError("its records overrun it")
         ref = ChunkRef(rec_pos, p, rlen, compression, usize, crc)
-        data = _decompress(mm[p:p + rlen], compression, usize)
+        try:
+            data = _decompress(mm[p:p + rlen], compression, usize)
+        except McapFormatError:
+            raise
+        except Exception as exc:  # zstd/lz4 errors on damaged bytes
+            raise _DamagedChunkError(f"does not decompress ({exc})") from exc
         if len(data) != usize:
-            raise McapFormatError(f"chunk decompressed to {len(data)} bytes, expected {usize}")
+            raise _DamagedChunkError(f"decompressed to {len(data)} bytes, expected {usize}")
         if self._verify_crc and crc and zlib.crc32(data) != crc:
-            raise McapFormatError("chunk CRC mismatch")
+            raise _DamagedChunkError("CRC mismatch")
         index = len(s.chunks)
         refs: list[MessageRef] = []
         q, m = 0, len(data)
         while q < m:
             if q + 9 > m:
-                raise McapFormatError("chunk ends inside a record")
+                raise _DamagedChunkError("ends inside a record")
             op, ln = _REC.unpack_from(data, q)
             qa, qb = q + 9, q + 9 + ln
             if qb > m:
-                raise McapFormatError("record overruns its chunk")
+                raise _DamagedChunkError("a record overruns its chunk")
             if op == Opcode.MESSAGE:
                 cid, seq, lt, pt = _MSG.unpack_from(data, qa)
                 refs.append(MessageRef(cid, seq, lt, pt, index, qa + _MSG.size, qb))

@@ -25,6 +25,23 @@ class EpisodeError(SgdappError, ValueError):
     """An episode file cannot be read as an episode; the message names the file (and frame)."""
 
 
+class DamagedEpisodeError(EpisodeError):
+    """Bytes inside the file are damaged (a chunk fails its CRC), so some frames cannot be read."""
+
+
+def frame_ranges(frames: list[int]) -> str:
+    """'3-6, 9' for [3, 4, 5, 6, 9]: lost frames as a person reads them."""
+    out: list[str] = []
+    i = 0
+    while i < len(frames):
+        j = i
+        while j + 1 < len(frames) and frames[j + 1] == frames[j] + 1:
+            j += 1
+        out.append(str(frames[i]) if i == j else f"{frames[i]}-{frames[j]}")
+        i = j + 1
+    return ", ".join(out)
+
+
 @dataclass(frozen=True)
 class Step:
     index: int
@@ -83,10 +100,19 @@ def _json_value(text: str) -> Any:
 
 
 class EpisodeReader:
-    """Random access to one episode file (complete or crash-cut)."""
+    """Random access to one episode file (complete or crash-cut).
 
-    def __init__(self, path: str | Path, verify_crc: bool | None = None) -> None:
-        """verify_crc: check chunk CRCs (default: only for files without a footer)."""
+    Every chunk's CRC is checked on opening. Frames lost to damage (a chunk that fails its check,
+    or a gap in the frame numbers) are an error by default (`DamagedEpisodeError`, naming the
+    frames); with `damaged="skip"` the reader keeps the intact frames, says which were lost in
+    `lost_frames`, and `segments()` gives the runs of consecutive frames, so nothing downstream
+    joins two frames that were not neighbours.
+    """
+
+    def __init__(self, path: str | Path, damaged: str = "error", verify_crc: bool = True) -> None:
+        """verify_crc=False skips the CRC check (only to measure what it costs: benchmarks/recorder.py --read)."""
+        if damaged not in ("error", "skip"):
+            raise ValueError(f"damaged must be 'error' or 'skip', got {damaged!r}")
         self.path = Path(path)
         try:
             self._file = McapFile(self.path, verify_crc=verify_crc)
@@ -94,9 +120,34 @@ class EpisodeReader:
             raise EpisodeError(str(exc)) from exc
         try:
             self._index()
+            if self.unrepaired_lost_frames and damaged == "error":
+                raise DamagedEpisodeError(self.damage_text() + "; `sgdapp dataset repair` keeps the intact "
+                                          "frames, or skip the damaged ones (--skip-damaged)")
         except BaseException:
             self._file.close()
             raise
+
+    @property
+    def damage(self) -> list[str]:
+        """What the scan stepped over, one line each (empty for a sound file)."""
+        return [d.reason for d in self._file.scan.damaged]
+
+    def damage_text(self) -> str:
+        """One line: which frames are lost and why."""
+        why = "; ".join(self.damage) or "frames missing from the file"
+        lost = self.unrepaired_lost_frames
+        return (f"{self.path}: {len(lost)} of {self.recorded_frames} frames damaged "
+                f"(frames {frame_ranges(lost)}): {why}")
+
+    def segments(self) -> list[tuple[int, int]]:
+        """(start, stop) frame-index ranges of consecutive recorded frames: one for a sound episode."""
+        out: list[tuple[int, int]] = []
+        start = 0
+        for i in range(1, len(self._frames) + 1):
+            if i == len(self._frames) or self._frames[i] != self._frames[i - 1] + 1:
+                out.append((start, i))
+                start = i
+        return out if self._frames else []
 
     # -- opening ---------------------------------------------------------------------------
     def _index(self) -> None:
@@ -120,6 +171,7 @@ class EpisodeReader:
                 by_topic.setdefault(topic, []).append(m)
         self._events = [m for m in by_topic.pop(ch.EVENTS.topic, [])]
         self._per_step: dict[str, dict[int, MessageRef]] = {}
+        numbered = True
         for spec in ch.ALL:
             if not spec.per_step:
                 continue
@@ -129,6 +181,7 @@ class EpisodeReader:
                 self._per_step[spec.topic] = {m.sequence: m for m in msgs}
             else:  # not numbered by a sgdapp writer: align by order
                 self._per_step[spec.topic] = dict(enumerate(sorted(msgs, key=lambda m: m.log_time)))
+                numbered = False
         missing = [s.topic for s in ch.REQUIRED_PER_STEP if not self._per_step[s.topic]]
         if missing and scan.messages and (scan.complete or len(missing) < len(ch.REQUIRED_PER_STEP)):
             raise EpisodeError(f"{self.path}: no messages on required channel(s) {', '.join(missing)}")
@@ -138,6 +191,20 @@ class EpisodeReader:
             common = keys if common is None else common & keys
         self._frames = sorted(common or ())
         self.metadata = self._read_metadata()
+        # The writer numbers frames 0, 1, 2, ... and says at closing how many it wrote, so a gap
+        # (or a shortfall) is frames lost after recording. A crash-cut file says nothing at
+        # closing; its cut-off end is the crash's, not damage.
+        written = self.metadata.get("recorded_frames")
+        expected = int(written) if isinstance(written, int) and scan.complete else (
+            self._frames[-1] + 1 if self._frames else 0)
+        have = set(self._frames)
+        self.lost_frames: list[int] = [f for f in range(expected) if f not in have] if numbered else []
+        """Frame numbers the writer wrote that this file no longer holds (damage, or a repair)."""
+        self.recorded_frames = max(expected, len(self._frames))
+        repaired = self.metadata.get("lost_frames")  # `dataset repair` wrote down what it lost
+        known = {int(f) for f in repaired} if isinstance(repaired, list) else set()
+        self.unrepaired_lost_frames = [f for f in self.lost_frames if f not in known]
+        """Lost frames no repair has accounted for: damage since the file was last written."""
 
     def _read_metadata(self) -> dict[str, Any]:
         scan = self._file.scan
@@ -154,6 +221,7 @@ class EpisodeReader:
                     meta.update({k: _json_value(v) for k, v in rec.metadata.items()})
         meta["complete"] = bool(scan.complete and meta.get("complete", False))
         meta.setdefault("success", None)
+        meta["recorded_frames"] = meta.get("frames")  # what the writer said it wrote, if it closed
         meta["frames"] = len(self._frames)
         if self._frames:
             t0 = self._time(self._frames[0])

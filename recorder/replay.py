@@ -10,6 +10,8 @@ the executed targets.
 
 from __future__ import annotations
 
+import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +20,7 @@ import rerun as rr
 from sgdapp.recorder import channels as ch
 from sgdapp.recorder.reader import EpisodeReader
 
+log = logging.getLogger(__name__)
 TIMELINE = "episode_time"
 FRAME_TIMELINE = "frame"
 # Label colours for the annotation context: background grey, then distinct object colours.
@@ -33,6 +36,7 @@ class ReplayConfig:
     max_depth_m: float = 5.0
     log_points: bool = True
     log_policy: bool = True  # the policy's view, where the episode has one
+    skip_damaged: bool = False  # show the intact frames of a damaged episode (else it is an error)
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, T_base_camera: np.ndarray, stride: int = 1,
@@ -141,15 +145,28 @@ def log_policy_view(ep: EpisodeReader, rec: rr.RecordingStream, p: str, t0: floa
 
 def save_rrd(episodes: list[tuple[str, Path]], out: str | Path, application_id: str = "sgdapp",
              config: ReplayConfig | None = None) -> dict[str, int]:
-    """Log (prefix, episode path) pairs into one recording saved at `out`; frames per prefix."""
+    """Log (prefix, episode path) pairs into one recording saved at `out`; frames per prefix.
+    The recording is written beside `out` and moved there once whole, so an episode that cannot
+    be read leaves an existing `out` as it was."""
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     rec = rr.RecordingStream(application_id)
-    rec.save(str(out))
+    rec.save(str(tmp))
     counts = {}
+    done = False
+    damaged = "skip" if config is not None and config.skip_damaged else "error"
     try:
         for prefix, path in episodes:
-            with EpisodeReader(path) as ep:
+            with EpisodeReader(path, damaged=damaged) as ep:
+                if ep.unrepaired_lost_frames:
+                    log.warning("%s; showing the other %d frames", ep.damage_text(), len(ep))
                 counts[prefix or str(path)] = log_episode(ep, rec, prefix, config)
+        done = True
     finally:
         rec.flush()
         rec.disconnect()
+        if done:
+            os.replace(tmp, out)
+        else:
+            tmp.unlink(missing_ok=True)
     return counts

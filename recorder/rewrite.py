@@ -30,6 +30,17 @@ class RepairResult:
     chunks_kept: int
     bytes_lost: int  # bytes after the last intact record, not recoverable
     problem: str | None
+    lost_frames: tuple[int, ...] = ()  # frame numbers the file no longer holds (damage, a crash's gap)
+    complete: bool = False  # the repaired file still holds every frame that was recorded
+
+    def describe(self) -> str:
+        """One line for the user: what was kept and what was lost."""
+        from sgdapp.recorder.reader import frame_ranges
+
+        lost = (f"frames {frame_ranges(list(self.lost_frames))} lost" if self.lost_frames else "no frame lost")
+        tail = f", {self.bytes_lost} trailing byte(s) unrecoverable" if self.bytes_lost else ""
+        return (f"repaired {self.path.name}: {self.frames} frames, {self.duration:.1f} s kept from "
+                f"{self.chunks_kept} chunk(s); {lost}{tail} ({self.problem})")
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -101,20 +112,31 @@ def _final_meta(path: Path) -> dict[str, Any]:
 
 
 def repair_episode(path: str | Path, backup_dir: str | Path | None = None) -> RepairResult:
-    """Give a crash-cut episode a proper summary, keeping every intact chunk; mark it incomplete.
+    """Rewrite an episode from every intact chunk, with a proper summary.
 
-    The original is moved to `backup_dir` (when given) after the repaired file is in place.
+    A crash-cut file (no summary) keeps what was written before the cut and is marked incomplete.
+    A closed file with damage inside keeps every chunk that passes its check, before and after
+    the damage; if frames were lost it is marked incomplete and its metadata lists them
+    (`lost_frames`), so the reader splits the episode there and says so; if none were (the damage
+    was in the index records), it stays complete. The original is moved to `backup_dir` (when
+    given) after the repaired file is in place.
     """
     path = Path(path)
-    with EpisodeReader(path) as ep:  # validates channels, counts complete frames
+    with EpisodeReader(path, damaged="skip") as ep:  # validates channels, counts complete frames
         meta = dict(ep.metadata)
         frames, duration = len(ep), float(meta["duration"])
+        lost, recorded, was_complete = list(ep.lost_frames), ep.recorded_frames, ep.complete
+        damage = ep.damage
     with McapFile(path) as src:
-        problem = src.scan.problem
-        lost = path.stat().st_size - src.scan.intact_bytes
+        problem = "; ".join(damage) or src.scan.problem
+        if problem is None:
+            problem = "the index records did not match the file" if was_complete else "file had no summary"
+        lost_bytes = 0 if src.scan.complete else path.stat().st_size - src.scan.intact_bytes
         chunks = len(src.scan.chunks)
-        meta.update({"complete": False, "frames": frames, "duration": duration,
-                     "repaired": problem or "file had no summary"})
+        complete = was_complete and not lost and bool(meta.get("complete"))
+        meta.update({"complete": complete, "frames": recorded, "duration": duration, "repaired": problem,
+                     "lost_frames": lost})
+        meta.pop("recorded_frames", None)
         if meta.get("success") is None:
             meta["success"] = None
         tmp = _tmp_for(path, "repair")
@@ -126,15 +148,16 @@ def repair_episode(path: str | Path, backup_dir: str | Path | None = None) -> Re
     if backup_dir is not None:
         bdir = Path(backup_dir)
         bdir.mkdir(parents=True, exist_ok=True)
-        backup = bdir / f"{path.stem}.crashed.mcap"
+        tag = "crashed" if not was_complete else "damaged"
+        backup = bdir / f"{path.stem}.{tag}.mcap"
         n = 1
         while backup.exists():
-            backup = bdir / f"{path.stem}.crashed.{n}.mcap"
+            backup = bdir / f"{path.stem}.{tag}.{n}.mcap"
             n += 1
-        os.link(path, backup)  # keep the cut original; the hard link survives the replace below
+        os.link(path, backup)  # keep the original; the hard link survives the replace below
     os.replace(tmp, path)
     _fsync_dir(path.parent)
-    return RepairResult(path, frames, duration, chunks, lost, problem)
+    return RepairResult(path, frames, duration, chunks, lost_bytes, problem, tuple(lost), complete)
 
 
 def replace_labels(path: str | Path, labels: Sequence[np.ndarray] | np.ndarray, source: str = "mask",

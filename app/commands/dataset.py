@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     val.add_argument("dataset", type=Path)
     val.add_argument("--json", action="store_true")
     val.set_defaults(func=run_validate)
-    rep = ds_sub.add_parser("repair", help="give crash-cut episodes a summary and index them as incomplete")
+    rep = ds_sub.add_parser("repair", help="rewrite crash-cut and damaged episodes from every intact chunk")
     rep.add_argument("dataset", type=Path)
     rep.set_defaults(func=run_repair)
     dis = ds_sub.add_parser("discard-last", help="remove the last episode (its file goes to DATASET/trash/)")
@@ -113,8 +113,7 @@ def run_repair(args: argparse.Namespace) -> int:
     except DatasetError as exc:
         raise CliError(str(exc)) from exc
     for r in results:
-        print(f"repaired {r.path.name}: {r.frames} frames, {r.duration:.1f} s kept from {r.chunks_kept} chunk(s), "
-              f"{r.bytes_lost} trailing byte(s) unrecoverable ({r.problem})")
+        print(r.describe())
     if not results:
         print("nothing to repair")
     return 0

@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=9876, help="port for --serve / --spawn (default 9876)")
     p.add_argument("--all", action="store_true", help="with a dataset: include failed and incomplete episodes")
     p.add_argument("--point-stride", type=int, default=2, help="subsample the point cloud by this per axis")
+    p.add_argument("--skip-damaged", action="store_true",
+                   help="show the intact frames of damaged episodes, with a warning (default: refuse them)")
     p.set_defaults(func=run)
 
 
@@ -53,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--point-stride must be at least 1")
     episodes = _episodes(args.target, args.all)
     if args.save is not None:
-        return _save(episodes, args.save, args.point_stride)
+        return _save(episodes, args.save, args.point_stride, args.skip_damaged)
     # --spawn / --serve: the recording is only the viewer's input, so it lives in a temporary
     # folder that goes when the viewer or server stops (a dataset's recording is tens of MB).
     previous = {sig: signal.signal(sig, _exit_on_signal) for sig in (signal.SIGTERM, signal.SIGHUP)}
@@ -72,7 +74,7 @@ def _exit_on_signal(signum: int, _frame: object) -> None:
 
 def _view(episodes: list[tuple[str, Path]], tmp: Path, args: argparse.Namespace) -> int:
     out = tmp / f"{args.target.stem or 'replay'}.rrd"
-    _save(episodes, out, args.point_stride)
+    _save(episodes, out, args.point_stride, args.skip_damaged)
     cmd = [_rerun_binary(), "--bind", "127.0.0.1", "--port", str(args.port)]
     if args.serve:
         cmd.append("--serve-grpc")
@@ -81,12 +83,12 @@ def _view(episodes: list[tuple[str, Path]], tmp: Path, args: argparse.Namespace)
     return _run_child(cmd)
 
 
-def _save(episodes: list[tuple[str, Path]], out: Path, point_stride: int) -> int:
+def _save(episodes: list[tuple[str, Path]], out: Path, point_stride: int, skip_damaged: bool = False) -> int:
     from sgdapp.recorder.reader import EpisodeError
     from sgdapp.recorder.replay import ReplayConfig, save_rrd
 
     try:
-        counts = save_rrd(episodes, out, config=ReplayConfig(point_stride=point_stride))
+        counts = save_rrd(episodes, out, config=ReplayConfig(point_stride=point_stride, skip_damaged=skip_damaged))
     except EpisodeError as exc:
         raise CliError(str(exc)) from exc
     frames = sum(counts.values())

@@ -84,6 +84,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--include-incomplete", action="store_true", help="also train on incomplete episodes")
     p.add_argument("--include-failed", action="store_true", help="also train on episodes marked failed")
+    p.add_argument("--skip-damaged", action="store_true",
+                   help="train on the intact frames of damaged episodes, with a warning (default: refuse them; "
+                        "`sgdapp dataset repair` keeps the intact frames for good)")
     p.add_argument(
         "--headless",
         action="store_true",
@@ -187,7 +190,8 @@ def train(args: argparse.Namespace, world: World | None) -> int:
     )
     if world is not None and not world.is_main:
         barrier()  # rank 0 builds the point-cloud cache once; the others then read it
-    frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects)
+    frames = prepare_frames(args.dataset, entries, cfg, args.seed, n_objects=args.objects,
+                            skip_damaged=args.skip_damaged)
     if world is not None and world.is_main:
         barrier()
     samples = make_samples(frames, cfg)
