@@ -61,7 +61,10 @@ async def record_two(spec: RigSpec, root) -> list:
     assert len(entries) == 2 and all(e.frames > 8 for e in entries)
     with EpisodeReader(entries[0].path) as ep:
         a = ep.load_arrays(labels=False)
-    assert a.action[:, 0].sum() == pytest.approx(0.02) and a.action[:, 2].sum() == pytest.approx(0.01)
+    # Each label is the jog's goal minus the measured TCP (what a policy's delta means), so the
+    # goals the labels reach rise by the presses: two of +x, one of +z.
+    goals = a.tcp[:, :3, 3] + a.action[:, :3]
+    np.testing.assert_allclose(goals[-1] - goals[0], [0.02, 0.0, 0.01], atol=1e-3)
     return entries
 
 
