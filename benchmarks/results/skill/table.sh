@@ -63,4 +63,5 @@ exec ../../../.venv/bin/python ../../eval_table.py \
   "6000 steps, n_action_steps 3: sweep-into at k 6, training seed 1=sweep6k_s1_s1_k6_a3.json" \
   "6000 steps, n_action_steps 3: sweep-into at k 6, training seed 2=sweep6k_s2_s2_k6_a3.json" \
   "6000 steps, n_action_steps 1: shelf-place at k 6, training seed 1=shelf6k_s1_s1_k6_a1.json" \
+  "6000 steps, n_action_steps 1: shelf-place at k 6, training seed 2=shelf6k_s2_s2_k6_a1.json" \
   --out ../skill.md
