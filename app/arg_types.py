@@ -102,4 +102,5 @@ def add_inference_overrides(p: argparse.ArgumentParser) -> None:
     """`--set FIELD=VALUE` for the fields a checkpoint may change after training (checked on load)."""
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="change how the trained network is used: n_action_steps=N (actions executed per "
-                        "chunk before the policy is asked again) or diffusion.inference_steps=N (DDIM steps)")
+                        "chunk before the policy is asked again), action_ensemble=off|gripper|all (with "
+                        "n_action_steps=1) or diffusion.inference_steps=N (DDIM steps)")

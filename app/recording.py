@@ -76,13 +76,13 @@ def record_episode(ds: Dataset, source: StepSource, operator: Operator, info: Ep
     ep_id = int(writer.path.stem.split("_")[-1])
     done_at = None
     frame = 0
+    relabel = source.recorded_action if isinstance(source, RelabellingSource) else None
     try:
         if hasattr(operator, "reset"):
             operator.reset()
         while not source.done:
             action = operator.act(obs)
-            label = source.recorded_action(obs, action) if isinstance(source, RelabellingSource) else action
-            writer.write(obs, label, qd=None if qd is None else qd())
+            writer.write(obs, action if relabel is None else relabel(obs, action), qd=None if qd is None else qd())
             if on_frame is not None:
                 on_frame(ep_id, frame, obs)
             frame += 1

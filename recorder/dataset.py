@@ -359,12 +359,12 @@ class Dataset:
             except EpisodeError as exc:
                 errors.append(str(exc))
         for e in self.entries:
-            if e.path.is_file():
+            # An indexed file is complete and sound as indexed, so only one whose bytes changed since
+            # (cut, damaged) needs reading; the others are not decompressed for nothing.
+            if e.path.is_file() and sha256_of(e.path) != e.sha256:
                 try:
-                    with EpisodeReader(e.path, damaged="skip") as ep:
-                        broken = not ep.complete or bool(ep.unrepaired_lost_frames)
-                    if broken or sha256_of(e.path) != e.sha256:
-                        todo.append((e.path, True, e))
+                    EpisodeReader(e.path, damaged="skip").close()  # readable at all?
+                    todo.append((e.path, True, e))
                 except EpisodeError as exc:
                     errors.append(str(exc))
         for path, rewrite, old in todo:
@@ -379,7 +379,7 @@ class Dataset:
                 md = ep.metadata
                 frames, duration = len(ep), float(md["duration"])
             if old is not None and res is not None:  # an indexed file: keep its marks, say what was lost
-                why = res.describe().split(": ", 1)[1]
+                why = res.outcome()
                 note = f"{old.note}; repaired: {why}" if old.note else f"repaired: {why}"
                 entry = replace(self._entry_for(path, frames, duration, old.success, res.complete and old.complete,
                                                 old.dropped, old.task, old.seed, note), created=old.created)

@@ -110,8 +110,8 @@ class McapFile:
     """An open MCAP file: the scan plus payload access with a small decompressed-chunk cache."""
 
     def __init__(self, path: str | Path, cache_bytes: int = 256 << 20, verify_crc: bool = True) -> None:
-        """verify_crc: check each chunk's CRC (the scan decompresses every chunk anyway, and the
-        check adds a few per cent to it; see benchmarks/recorder.py --read). A chunk that fails it
+        """verify_crc: check each chunk's CRC (the scan decompresses every chunk anyway; the check
+        costs the reader about a fifth of its frames/s, benchmarks/recorder.py --read). A chunk that fails it
         is stepped over and listed in `scan.damaged`, so a damaged byte never reads as data."""
         self.path = Path(path)
         try:

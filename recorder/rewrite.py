@@ -33,14 +33,18 @@ class RepairResult:
     lost_frames: tuple[int, ...] = ()  # frame numbers the file no longer holds (damage, a crash's gap)
     complete: bool = False  # the repaired file still holds every frame that was recorded
 
-    def describe(self) -> str:
-        """One line for the user: what was kept and what was lost."""
+    def outcome(self) -> str:
+        """What was kept and what was lost (an index note says it too)."""
         from sgdapp.recorder.reader import frame_ranges
 
         lost = (f"frames {frame_ranges(list(self.lost_frames))} lost" if self.lost_frames else "no frame lost")
         tail = f", {self.bytes_lost} trailing byte(s) unrecoverable" if self.bytes_lost else ""
-        return (f"repaired {self.path.name}: {self.frames} frames, {self.duration:.1f} s kept from "
-                f"{self.chunks_kept} chunk(s); {lost}{tail} ({self.problem})")
+        return (f"{self.frames} frames, {self.duration:.1f} s kept from {self.chunks_kept} chunk(s); "
+                f"{lost}{tail} ({self.problem})")
+
+    def describe(self) -> str:
+        """One line for the user."""
+        return f"repaired {self.path.name}: {self.outcome()}"
 
 
 def _fsync_dir(folder: Path) -> None:
