@@ -97,8 +97,8 @@ class EvalReport:
     errors: int = 0
     """Episodes that ended on an error (a fault or an exception), not on the task's own outcome:
     such a run measured the software, not the policy, and the command exits non-zero on it."""
-    policy_use: dict[str, int] = field(default_factory=dict)
-    """The checkpoint's use as scored (`n_action_steps`, `inference_steps`), after any `--set`:
+    policy_use: dict[str, int | str] = field(default_factory=dict)
+    """The checkpoint's use as scored (`n_action_steps`, `action_ensemble`, `inference_steps`), after any `--set`:
     two reports of one checkpoint can differ in it."""
     extra: dict[str, Any] = field(default_factory=dict)
 

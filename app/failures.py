@@ -14,8 +14,9 @@ grasping tasks (the object must be carried: pick-place, shelf-place, MetaWorld p
   timed_out_moving  none of the above, and the TCP was still moving at the time limit
   stalled           none of the above, and the TCP had come to rest
 
-non-grasping tasks (push, sweep-into): error, never_touched (the object never moved),
-timed_out_moving, stalled.
+non-grasping tasks (push, sweep-into, MetaWorld's contact tasks): error, never_touched (the object
+never moved), left_behind (moved, then lay still to the end with the hand gone from it: pushed
+short, or slid and lost on the way), timed_out_moving, stalled.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 
 GRASP_CLASSES = ("error", "never_closed", "closed_on_nothing", "dropped", "placed_outside", "timed_out_moving",
                  "stalled")
-CONTACT_CLASSES = ("error", "never_touched", "timed_out_moving", "stalled")
+CONTACT_CLASSES = ("error", "never_touched", "left_behind", "timed_out_moving", "stalled")
 FAILURE_CLASSES = tuple(dict.fromkeys(GRASP_CLASSES + CONTACT_CLASSES))
 
 
@@ -49,6 +50,8 @@ class FailureThresholds:
     moved: float = 0.01  # m the object must move (any direction) to count as touched
     moving: float = 0.002  # m per step of mean TCP speed over the last steps: still moving
     window: int = 10  # steps the "still moving" test looks at
+    at_rest: float = 0.0005  # m per step below which the object counts as lying still
+    apart: float = 0.06  # m between TCP and object beyond which the hand has left the object
 
 
 @dataclass
@@ -82,6 +85,8 @@ def classify_failure(trace: EpisodeTrace, grasping: bool, error: str | None = No
     if not grasping:
         if np.linalg.norm(obj - obj[0], axis=1).max() < th.moved:
             return "never_touched"
+        if _left_behind(tcp, obj, th):
+            return "left_behind"
         return "timed_out_moving" if moving else "stalled"
     if not closed.any():
         return "never_closed"
@@ -97,6 +102,15 @@ def classify_failure(trace: EpisodeTrace, grasping: bool, error: str | None = No
         released = not closed[max(first_up, k - 1): k + 1].all()
         return "placed_outside" if released else "dropped"
     return "timed_out_moving" if moving else "stalled"
+
+
+def _left_behind(tcp: np.ndarray, obj: np.ndarray, th: FailureThresholds) -> bool:
+    """The object lay still over the last `window` steps and the TCP ended away from it."""
+    tail = obj[-(th.window + 1):]
+    if len(tail) < th.window + 1:
+        return False
+    resting = bool((np.linalg.norm(np.diff(tail, axis=0), axis=1) < th.at_rest).all())
+    return resting and float(np.linalg.norm(tcp[-1] - obj[-1])) > th.apart
 
 
 def _still_moving(tcp: np.ndarray, th: FailureThresholds) -> bool:

@@ -107,10 +107,11 @@ class PolicyAdapter:
                 for row in chunk]
 
     @property
-    def use(self) -> dict[str, int]:
+    def use(self) -> dict[str, int | str]:
         """How the network is being used (what `--set` may change after training), for reports."""
         cfg = self.policy.cfg
-        return {"n_action_steps": int(cfg.n_action_steps), "inference_steps": int(cfg.diffusion.inference_steps)}
+        return {"n_action_steps": int(cfg.n_action_steps), "action_ensemble": str(cfg.action_ensemble),
+                "inference_steps": int(cfg.diffusion.inference_steps)}
 
     def last_view(self) -> PolicyView | None:
         """The newest cloud and the full horizon of the last `act`, as the policy kept them

@@ -63,6 +63,23 @@ def test_pushing_tasks(obj_moves, tcp_moves, want):
     assert classify_failure(t, grasping=False) == want
 
 
+def test_a_pushed_object_the_hand_went_on_without_is_left_behind():
+    """Slid with the hand for 10 steps, then lost: the object lies still while the TCP goes on (or
+    stops well away from it). Held against the TCP to the end, it is not left behind."""
+    def episode(tcp_after):
+        t = EpisodeTrace()
+        for i in range(10):
+            t.add([0.40 + 0.005 * i, 0.0, 0.03], 0.0, [0.45 + 0.005 * i, 0.0, TABLE])
+        for x in tcp_after:
+            t.add([x, 0.0, 0.03], 0.0, [0.495, 0.0, TABLE])
+        return t
+
+    assert classify_failure(episode([0.45 + 0.01 * i for i in range(15)]), grasping=False) == "left_behind"
+    assert classify_failure(episode([0.60] * 15), grasping=False) == "left_behind"
+    assert classify_failure(episode([0.47] * 15), grasping=False) == "stalled"  # still at the object
+    assert classify_failure(episode([0.45 + 0.01 * i for i in range(5)]), grasping=False) == "timed_out_moving"
+
+
 def test_counts_skip_successes_and_keep_the_class_order():
     assert count_failures([None, "dropped", "never_closed", None, "dropped"]) == {"never_closed": 1, "dropped": 2}
     assert list(count_failures(["stalled", "error"])) == ["error", "stalled"]

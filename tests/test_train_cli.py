@@ -427,7 +427,11 @@ def test_set_changes_how_eval_and_deploy_use_a_checkpoint(dataset, tmp_path, cap
     steps, report = 6, tmp_path / "report.json"
     assert main(["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", str(steps),
                  "--set", "n_action_steps=2", "--set", "diffusion.inference_steps=4", "--out", str(report)]) == 0
-    assert json.loads(report.read_text())["policy_use"] == {"n_action_steps": 2, "inference_steps": 4}
+    assert json.loads(report.read_text())["policy_use"] == {"n_action_steps": 2, "action_ensemble": "off",
+                                                             "inference_steps": 4}
+    assert main(["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", "2",
+                 "--set", "n_action_steps=1", "--set", "action_ensemble=gripper", "--out", str(report)]) == 0
+    assert json.loads(report.read_text())["policy_use"]["action_ensemble"] == "gripper"
     for n in (1, 3):
         log = tmp_path / f"deploy{n}"
         assert main(["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", str(steps),
