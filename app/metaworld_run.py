@@ -126,10 +126,12 @@ def evaluate(checkpoint: str | Path | None, task: str, episodes: int = 20, seed:
             f"{' (' + rep.error + ')' if rep.error else ''}")
 
     try:
-        return run_evaluation(env, policy or ExpertPolicy(env), settings,
-                              checkpoint=EXPERT if checkpoint is None else str(checkpoint), on_episode=progress)
+        report = run_evaluation(env, policy or ExpertPolicy(env), settings,
+                                checkpoint=EXPERT if checkpoint is None else str(checkpoint), on_episode=progress)
     finally:
         env.close()
+    report.extra["view"] = view_name(cfg)
+    return report
 
 
 __all__ = ["EPISODE_STEPS", "EXPERT", "DemoReport", "ExpertPolicy", "evaluate", "record_demos"]

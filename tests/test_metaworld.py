@@ -567,9 +567,40 @@ def test_metaworld_eval_exits_non_zero_on_episode_errors(tmp_path, capsys, monke
 
     monkeypatch.setattr(run, "load_policy", lambda *a, **kw: Faulty())
     monkeypatch.setattr("sgdapp.app.provenance.trained_tasks", lambda ckpt: [])  # no weights needed
+    monkeypatch.setattr("sgdapp.app.commands.metaworld_bench.trained_view", lambda ckpt: None)
     ckpt, out = tmp_path / "ckpt", tmp_path / "report.json"
     ckpt.mkdir()
     assert main(["metaworld", "eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1",
                  "--out", str(out)]) == 1
     assert "1 of 1 episodes ended on an error" in capsys.readouterr().err
     assert json.loads(out.read_text())["errors"] == 1
+
+
+def test_eval_defaults_to_the_view_the_checkpoint_was_trained_in(demos, checkpoint, capsys, tmp_path):
+    """The checkpoint keeps its demos' view, and `metaworld eval` without --view uses it: a
+    near-view policy is never scored through corner2 by omission. Another view is allowed (a
+    camera-change experiment) and said so."""
+    import shutil
+
+    from sgdapp.app.cli import main
+    from sgdapp.app.provenance import trained_view
+    from sgdapp.policy.checkpoint import load_provenance
+
+    assert load_provenance(checkpoint)["view"] == "corner2" == trained_view(checkpoint)
+    near = tmp_path / "near"
+    shutil.copytree(checkpoint, near)
+    record = json.loads((near / "provenance.json").read_text())
+    (near / "provenance.json").write_text(json.dumps({**record, "view": "near"}))
+    out = tmp_path / "report.json"
+    assert main(["metaworld", "eval", "--ckpt", str(near), "--task", "push", "--episodes", "1", "--steps", "2",
+                 "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["extra"]["view"] == "near"
+    assert "view near" in capsys.readouterr().out
+    assert main(["metaworld", "eval", "--ckpt", str(near), "--task", "push", "--episodes", "1", "--steps", "2",
+                 "--view", "corner2", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["extra"]["view"] == "corner2"
+    assert "trained on demos recorded in view near; evaluating in view corner2" in capsys.readouterr().err
+    older = tmp_path / "older"  # trained before provenance kept the view: its dataset answers
+    shutil.copytree(checkpoint, older)
+    (older / "provenance.json").write_text(json.dumps({k: v for k, v in record.items() if k != "view"}))
+    assert trained_view(older) == "corner2"

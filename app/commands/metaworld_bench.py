@@ -10,16 +10,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
 from sgdapp.app.arg_types import add_inference_overrides, camera_offset, checkpoint_folder, region_scale
 from sgdapp.app.errors import CliError
-from sgdapp.app.provenance import ANY_TASK_HELP, check_task
+from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_view
 
 VIEWS = ("corner2", "near")  # sim.metaworld.env.VIEWS (MetaWorld is imported only when a subcommand runs)
+DEFAULT_VIEW = "corner2"
 VIEW_HELP = ("camera set-up: corner2 (MetaWorld's own pose, 128x128, as DP3 renders it) or near (corner2 moved "
-             "near the table as the paper's code does, 256x256); evaluate with the view the demos were recorded in")
+             "near the table as the paper's code does, 256x256)")
+EVAL_VIEW_HELP = (VIEW_HELP + "; default: the view the checkpoint's demos were recorded in (else "
+                  + DEFAULT_VIEW + "). Another view is a camera-change experiment, and is said so")
 INSTALL_HINT = "MetaWorld is not installed here: run `bash scripts/setup_metaworld.sh` and use .venv-mw/bin/sgdapp"
 
 
@@ -32,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", required=True, type=Path, help="dataset folder")
     r.add_argument("--demos", type=int, default=10, help="successful demos to keep (default %(default)s)")
     r.add_argument("--first-seed", type=int, default=0, help="first demo seed (demo seeds count up from here)")
-    r.add_argument("--view", choices=VIEWS, default="corner2", help=VIEW_HELP)
+    r.add_argument("--view", choices=VIEWS, default=DEFAULT_VIEW, help=VIEW_HELP + " (default %(default)s)")
     r.set_defaults(func=cmd_record)
     e = mw.add_parser("eval", help="closed-loop rollouts of a checkpoint on evaluation seeds")
     who = e.add_mutually_exclusive_group(required=True)
@@ -48,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--steps", type=int, default=None, help="episode length (default: 200, as DP3)")
     e.add_argument("--demos", type=Path, default=None, help="the training dataset: check its seeds are disjoint")
     e.add_argument("--out", type=Path, default=None, help="write the JSON report here")
-    e.add_argument("--view", choices=VIEWS, default="corner2", help=VIEW_HELP)
+    e.add_argument("--view", choices=VIEWS, default=None, help=EVAL_VIEW_HELP)
     add_inference_overrides(e)
     e.set_defaults(func=cmd_eval)
 
@@ -93,9 +97,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError("--set changes how a checkpoint is used; the scripted expert has none")
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
+    view = args.view
     if args.ckpt is not None:
         checkpoint_folder(args.ckpt)
         check_task(args.ckpt, f"metaworld/{args.task}", args.any_task)  # the recorder's name for its demos
+        trained = trained_view(args.ckpt)
+        if view is None:
+            view = trained
+        elif trained is not None and trained != view:
+            print(f"note: {args.ckpt} was trained on demos recorded in view {trained}; evaluating in view {view}",
+                  file=sys.stderr)
+    view = view or DEFAULT_VIEW
     demo_seeds = None
     if args.demos is not None:
         from sgdapp.recorder.dataset import Dataset
@@ -107,10 +119,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for e in demos[:1]:  # one recording, one view
             with EpisodeReader(e.path) as reader:
                 views.add(reader.metadata.get("extra", {}).get("view", "corner2"))
-        if views and views != {args.view}:
+        if views and views != {view}:
             raise CliError(f"the demos in {args.demos} were recorded with view {', '.join(sorted(views))}, "
-                           f"not {args.view}: pass --view {sorted(views)[0]}")
-    cfg = mw.view_config(args.view, args.task, region_scale=args.region_scale,
+                           f"not {view}: pass --view {sorted(views)[0]}")
+    cfg = mw.view_config(view, args.task, region_scale=args.region_scale,
                          camera_offset=tuple(args.camera_offset), max_steps=args.steps or mw.EPISODE_STEPS)
     try:
         rep = run.evaluate(None if args.expert else args.ckpt, args.task, args.episodes, args.seed, cfg,
@@ -122,7 +134,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2))
     print(f"{args.task}: {rep.successes}/{rep.episodes} successful ({100 * rep.success_rate:.0f}%, 95% CI "
-          f"{100 * rep.ci95_low:.0f}-{100 * rep.ci95_high:.0f}%), k={rep.region_scale:g}, {rep.wall_s:.0f} s")
+          f"{100 * rep.ci95_low:.0f}-{100 * rep.ci95_high:.0f}%), k={rep.region_scale:g}, view {view}, "
+          f"{rep.wall_s:.0f} s")
     if rep.failures:
         print("failures: " + ", ".join(f"{name} {n}" for name, n in rep.failures.items()))
     from sgdapp.app.evaluation import errors_exit
