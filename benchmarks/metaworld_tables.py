@@ -369,8 +369,8 @@ def main() -> None:
     ap.add_argument("--region-scales", default="2,4,6")
     ap.add_argument("--presets", default=",".join((*BASELINES, *STUDIES)),
                     help="run only these presets' (or variants') cells (default %(default)s)")
-    ap.add_argument("--view", choices=("corner2", "near"), default="corner2",
-                    help="camera set-up for demos and rollouts (`sgdapp metaworld record --view`)")
+    ap.add_argument("--view", choices=("corner2", "near"), default="near",
+                    help="camera set-up for demos and rollouts (`sgdapp metaworld record --view`; default %(default)s)")
     ap.add_argument("--eval-set", default="",
                     help="how the checkpoints are used when scored: sgdapp metaworld eval --set values")
     ap.add_argument("--report-only", action="store_true")

@@ -17,10 +17,11 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from sgdapp.app.provenance import trained_view
 from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, OracleLabeler, RolloutResult, load_policy, run_episode
 from sgdapp.app.seeds import eval_seeds
 from sgdapp.drivers.interfaces import Action, Observation
-from sgdapp.sim.metaworld.env import MetaWorldConfig, MetaWorldEnv
+from sgdapp.sim.metaworld.env import MetaWorldEnv, view_config
 from sgdapp.sim.metaworld.expert import ExpertPolicy
 
 
@@ -136,10 +137,13 @@ def main() -> None:
                     help="only compare the first N actions' heading with the expert's, per scene")
     ap.add_argument("--along-expert", action="store_true",
                     help="only query the policy along the expert's trajectory and print where it disagrees")
+    ap.add_argument("--view", choices=("corner2", "near"), default=None,
+                    help="camera set-up (default: the one the checkpoint's demos were recorded in)")
     args = ap.parse_args()
 
     policy = load_policy(args.ckpt, seed=args.seed, threads=1)
-    env = MetaWorldEnv(args.task, MetaWorldConfig(region_scale=args.region_scale))
+    view = args.view or trained_view(args.ckpt) or "corner2"
+    env = MetaWorldEnv(args.task, view_config(view, args.task, region_scale=args.region_scale))
     if args.along_expert:
         rows: list[tuple[int, float, float]] = []
         try:

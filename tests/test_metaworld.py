@@ -604,3 +604,9 @@ def test_eval_defaults_to_the_view_the_checkpoint_was_trained_in(demos, checkpoi
     shutil.copytree(checkpoint, older)
     (older / "provenance.json").write_text(json.dumps({k: v for k, v in record.items() if k != "view"}))
     assert trained_view(older) == "corner2"
+    (older / "provenance.json").write_text(json.dumps({**record, "view": None, "dataset": str(tmp_path / "gone")}))
+    assert trained_view(older) is None  # nothing says: the only view of that time, and a note
+    assert main(["metaworld", "eval", "--ckpt", str(older), "--task", "push", "--episodes", "1", "--steps", "2",
+                 "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["extra"]["view"] == "corner2"
+    assert "does not say which view" in capsys.readouterr().err

@@ -19,10 +19,11 @@ from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_view
 
 VIEWS = ("corner2", "near")  # sim.metaworld.env.VIEWS (MetaWorld is imported only when a subcommand runs)
-DEFAULT_VIEW = "corner2"
+DEFAULT_VIEW = "near"  # chosen on the diagnostic seed over ten tasks (docs/results.md)
+LEGACY_VIEW = "corner2"  # the view of demos recorded before the view was kept with them
 VIEW_HELP = ("camera set-up: corner2 (MetaWorld's own pose, 128x128, as DP3 renders it) or near (corner2 moved "
              "near the table as the paper's code does, 256x256)")
-EVAL_VIEW_HELP = (VIEW_HELP + "; default: the view the checkpoint's demos were recorded in (else "
+EVAL_VIEW_HELP = (VIEW_HELP + "; default: the view the checkpoint's demos were recorded in (the expert: "
                   + DEFAULT_VIEW + "). Another view is a camera-change experiment, and is said so")
 INSTALL_HINT = "MetaWorld is not installed here: run `bash scripts/setup_metaworld.sh` and use .venv-mw/bin/sgdapp"
 
@@ -87,6 +88,38 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demos_seeds_and_view(path: Path) -> tuple[list[int], str]:
+    """The training dataset's demo seeds (to check the evaluation's are disjoint) and its view."""
+    from sgdapp.recorder.dataset import Dataset
+    from sgdapp.recorder.reader import EpisodeReader
+
+    demos = list(Dataset.open(path).episodes())
+    view = LEGACY_VIEW
+    for e in demos[:1]:  # one recording, one view
+        with EpisodeReader(e.path) as reader:
+            view = (reader.metadata.get("extra") or {}).get("view", LEGACY_VIEW)
+    return [e.seed for e in demos if e.seed is not None], view
+
+
+def _eval_view(args: argparse.Namespace, demos_view: str | None) -> str:
+    """`--view`, else the view the checkpoint's demos were recorded in, else that of `--demos`;
+    the expert, with neither, gets the default view."""
+    if args.ckpt is None:
+        return args.view or demos_view or DEFAULT_VIEW
+    trained = trained_view(args.ckpt)
+    if args.view is not None:
+        if trained is not None and trained != args.view:
+            print(f"note: {args.ckpt} was trained on demos recorded in view {trained}; evaluating in view "
+                  f"{args.view}", file=sys.stderr)
+        return args.view
+    if trained is not None or demos_view is not None:
+        return trained or demos_view or DEFAULT_VIEW
+    print(f"note: {args.ckpt} does not say which view its demos were recorded in (trained before the view was "
+          f"kept, its dataset gone); evaluating in view {LEGACY_VIEW}, the only one before then; pass --view",
+          file=sys.stderr)
+    return LEGACY_VIEW
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     run, mw = _imports()
     from sgdapp.policy.config import ConfigError
@@ -97,31 +130,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError("--set changes how a checkpoint is used; the scripted expert has none")
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
-    view = args.view
     if args.ckpt is not None:
         checkpoint_folder(args.ckpt)
         check_task(args.ckpt, f"metaworld/{args.task}", args.any_task)  # the recorder's name for its demos
-        trained = trained_view(args.ckpt)
-        if view is None:
-            view = trained
-        elif trained is not None and trained != view:
-            print(f"note: {args.ckpt} was trained on demos recorded in view {trained}; evaluating in view {view}",
-                  file=sys.stderr)
-    view = view or DEFAULT_VIEW
-    demo_seeds = None
-    if args.demos is not None:
-        from sgdapp.recorder.dataset import Dataset
-        from sgdapp.recorder.reader import EpisodeReader
-
-        demos = list(Dataset.open(args.demos).episodes())
-        demo_seeds = [e.seed for e in demos if e.seed is not None]
-        views = set()
-        for e in demos[:1]:  # one recording, one view
-            with EpisodeReader(e.path) as reader:
-                views.add(reader.metadata.get("extra", {}).get("view", "corner2"))
-        if views and views != {view}:
-            raise CliError(f"the demos in {args.demos} were recorded with view {', '.join(sorted(views))}, "
-                           f"not {view}: pass --view {sorted(views)[0]}")
+    demo_seeds, demos_view = _demos_seeds_and_view(args.demos) if args.demos is not None else (None, None)
+    view = _eval_view(args, demos_view)
+    if demos_view is not None and demos_view != view:
+        raise CliError(f"the demos in {args.demos} were recorded with view {demos_view}, not {view}: "
+                       f"pass --view {demos_view}")
     cfg = mw.view_config(view, args.task, region_scale=args.region_scale,
                          camera_offset=tuple(args.camera_offset), max_steps=args.steps or mw.EPISODE_STEPS)
     try:
