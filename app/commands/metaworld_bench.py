@@ -19,7 +19,7 @@ from sgdapp.app.errors import CliError
 from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_view
 
 VIEWS = ("corner2", "near")  # sim.metaworld.env.VIEWS (MetaWorld is imported only when a subcommand runs)
-DEFAULT_VIEW = "near"  # chosen on the diagnostic seed over ten tasks (docs/results.md)
+DEFAULT_VIEW = "near"  # chosen on the diagnostic seed (docs/results.md, "The near view on every task")
 LEGACY_VIEW = "corner2"  # the view of demos recorded before the view was kept with them
 VIEW_HELP = ("camera set-up: corner2 (MetaWorld's own pose, 128x128, as DP3 renders it) or near (corner2 moved "
              "near the table as the paper's code does, 256x256)")
