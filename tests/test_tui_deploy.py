@@ -91,6 +91,7 @@ async def test_click_mask_then_closed_loop_with_tracked_labels(tmp_path):
             truth = session.snapshot.obs.labels
             ys, xs = np.nonzero(truth == 1)
             k = np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2)
+            await pilot.pause(0.1)  # let the layout settle: a click placed with a stale image fit misses the cube
             view = screen.query_one("#colour", ClickableImage)
             await pilot.click("#colour", offset=view.fit.to_cell(xs[k], ys[k]))
             assert screen.labels is not None and (screen.labels == 1).sum() > 0
