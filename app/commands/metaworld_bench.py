@@ -16,7 +16,7 @@ from pathlib import Path
 
 from sgdapp.app.arg_types import add_inference_overrides, camera_offset, checkpoint_folder, region_scale
 from sgdapp.app.errors import CliError
-from sgdapp.app.provenance import ANY_TASK_HELP, check_task, trained_view
+from sgdapp.app.provenance import ANY_TASK_HELP, check_task, recorded_view, trained_view
 
 VIEWS = ("corner2", "near")  # sim.metaworld.env.VIEWS (MetaWorld is imported only when a subcommand runs)
 DEFAULT_VIEW = "near"  # chosen on the diagnostic seed (docs/results.md, "The near view on every task")
@@ -91,14 +91,9 @@ def cmd_record(args: argparse.Namespace) -> int:
 def _demos_seeds_and_view(path: Path) -> tuple[list[int], str]:
     """The training dataset's demo seeds (to check the evaluation's are disjoint) and its view."""
     from sgdapp.recorder.dataset import Dataset
-    from sgdapp.recorder.reader import EpisodeReader
 
     demos = list(Dataset.open(path).episodes())
-    view = LEGACY_VIEW
-    for e in demos[:1]:  # one recording, one view
-        with EpisodeReader(e.path) as reader:
-            view = (reader.metadata.get("extra") or {}).get("view", LEGACY_VIEW)
-    return [e.seed for e in demos if e.seed is not None], view
+    return [e.seed for e in demos if e.seed is not None], recorded_view(demos) or LEGACY_VIEW
 
 
 def _eval_view(args: argparse.Namespace, demos_view: str | None) -> str:
@@ -112,8 +107,10 @@ def _eval_view(args: argparse.Namespace, demos_view: str | None) -> str:
             print(f"note: {args.ckpt} was trained on demos recorded in view {trained}; evaluating in view "
                   f"{args.view}", file=sys.stderr)
         return args.view
-    if trained is not None or demos_view is not None:
-        return trained or demos_view or DEFAULT_VIEW
+    if trained is not None:
+        return trained
+    if demos_view is not None:
+        return demos_view
     print(f"note: {args.ckpt} does not say which view its demos were recorded in (trained before the view was "
           f"kept, its dataset gone); evaluating in view {LEGACY_VIEW}, the only one before then; pass --view",
           file=sys.stderr)
