@@ -45,14 +45,20 @@ class DemoReport:
 
 
 def record_demos(task: str, out: str | Path, n: int = 10, first_seed: int = 0, max_attempts: int | None = None,
-                 config: MetaWorldConfig | None = None) -> DemoReport:
-    """Record until the dataset holds `n` successful expert demos (resumes a partial dataset)."""
+                 config: MetaWorldConfig | None = None, hold: int = 0) -> DemoReport:
+    """Record until the dataset holds `n` successful expert demos (resumes a partial dataset).
+
+    `hold` keeps recording that many steps after the first success, the expert still acting (as
+    GDP3's recorder does): a demo cut at the first success ends wherever the object first came
+    within the task's tolerance, so the policy never sees the expert close in on the goal itself."""
     from sgdapp.recorder.dataset import Dataset
     from sgdapp.recorder.writer import EpisodeInfo, WriterConfig
 
     cfg = config or MetaWorldConfig()
     if cfg.region_scale != 1.0 or any(cfg.camera_offset):
         raise DemoError("demos come from the demonstrated region and the nominal camera (k = 1, no offset)")
+    if hold < 0:
+        raise DemoError(f"hold must be >= 0 steps, got {hold}")
     ds = Dataset.create(out, name=f"metaworld-{task}")
     used = {e.seed for e in ds.entries if e.seed is not None}
     have = [e for e in ds.episodes()]
@@ -74,19 +80,22 @@ def record_demos(task: str, out: str | Path, n: int = 10, first_seed: int = 0, m
                                    teleop="expert", seed=seed,
                                    extra={"metaworld_env": env.spec.env_name, "action_scale": env.action_scale,
                                           "objects": list(env.spec.objects), "max_steps": cfg.max_steps,
-                                          "view": view_name(cfg)})
+                                          "view": view_name(cfg), "hold_steps": hold})
                 writer = ds.begin_episode(info, writer_cfg)
+                succeeded_at = None
                 while not env.done:
                     action = env.expert_action()
                     writer.write(obs, action)
                     obs = env.step(action)
-                    if env.success():
+                    if succeeded_at is None and env.success():
+                        succeeded_at = env.steps
+                    if succeeded_at is not None and env.steps >= succeeded_at + hold:
                         break
                 attempts += 1
                 used.add(seed)
-                if env.success():
+                if succeeded_at is not None:
                     have.append(ds.finish_episode(writer, success=True))
-                    lengths.append(env.steps)
+                    lengths.append(succeeded_at)
                 else:
                     ds.discard(writer)
                     failed.append(seed)

@@ -241,6 +241,28 @@ def test_demos_are_successful_mcap_episodes(demos):
         assert np.linalg.norm(arr.h[:, 3:6] - arr.h[:, 6:9], axis=1).min() > 0.01  # two distinct fingertips
 
 
+def test_hold_keeps_the_expert_recording_past_the_first_success(demos, tmp_path):
+    from sgdapp.app.metaworld_run import DemoError, record_demos
+    from sgdapp.recorder.dataset import Dataset
+    from sgdapp.recorder.reader import EpisodeReader
+
+    out, _ = demos
+    cut = Dataset.open(out).episodes()[0]
+    held_rep = record_demos("push", tmp_path / "held", n=1, first_seed=cut.seed, hold=7)
+    held = Dataset.open(tmp_path / "held").episodes()[0]
+    assert held.seed == cut.seed and held.success
+    assert held.frames == cut.frames + 7  # the same demo, seven expert steps longer
+    assert held_rep.mean_steps == cut.frames  # steps to the first success, as before
+    with EpisodeReader(cut.path) as a, EpisodeReader(held.path) as b:
+        first, longer = a.load_arrays(), b.load_arrays()
+        assert b.metadata["extra"]["hold_steps"] == 7
+    np.testing.assert_allclose(longer.action[: cut.frames], first.action)  # the expert is seeded: same start
+    assert np.abs(longer.action[cut.frames:, :3]).sum() > 0  # it went on acting, not standing still
+    with pytest.raises(DemoError, match="hold"):
+        record_demos("push", tmp_path / "bad", n=1, hold=-1)
+
+
+
 @pytest.fixture(scope="module")
 def checkpoint(demos, tmp_path_factory):
     from sgdapp.app.cli import main

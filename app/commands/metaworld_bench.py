@@ -38,6 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--demos", type=int, default=10, help="successful demos to keep (default %(default)s)")
     r.add_argument("--first-seed", type=int, default=0, help="first demo seed (demo seeds count up from here)")
     r.add_argument("--view", choices=VIEWS, default=DEFAULT_VIEW, help=VIEW_HELP + " (default %(default)s)")
+    r.add_argument("--hold", type=int, default=0, metavar="STEPS",
+                   help="steps to go on recording after the first success, the expert still acting "
+                        "(default %(default)s)")
     r.set_defaults(func=cmd_record)
     e = mw.add_parser("eval", help="closed-loop rollouts of a checkpoint on evaluation seeds")
     who = e.add_mutually_exclusive_group(required=True)
@@ -79,9 +82,11 @@ def cmd_record(args: argparse.Namespace) -> int:
     _check_task(args.task, mw)
     if args.demos < 1:
         raise CliError("--demos must be at least 1")
+    if args.hold < 0:
+        raise CliError("--hold must be at least 0 steps")
     try:
         rep = run.record_demos(args.task, args.out, n=args.demos, first_seed=args.first_seed,
-                               config=mw.view_config(args.view, args.task))
+                               config=mw.view_config(args.view, args.task), hold=args.hold)
     except run.DemoError as exc:
         raise CliError(str(exc)) from None
     print(json.dumps(asdict(rep), indent=2))
