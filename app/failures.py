@@ -9,7 +9,8 @@ grasping tasks (the object must be carried: pick-place, shelf-place, MetaWorld p
   error             the episode ended on a fault (the arm was stopped; see the episode's error)
   never_closed      the gripper was never commanded closed
   closed_on_nothing closed at least once, but the object never left the table
-  dropped           lifted, then fell while the gripper was still commanded closed
+  set_down_held     lifted, then brought back down still in the closed hand, away from the goal
+  dropped           lifted, then fell out of the hand while the gripper was still commanded closed
   placed_outside    lifted and released by the policy, but not where the task wanted it
   timed_out_moving  none of the above, and the TCP was still moving at the time limit
   stalled           none of the above, and the TCP had come to rest
@@ -27,8 +28,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-GRASP_CLASSES = ("error", "never_closed", "closed_on_nothing", "dropped", "placed_outside", "timed_out_moving",
-                 "stalled")
+GRASP_CLASSES = ("error", "never_closed", "closed_on_nothing", "set_down_held", "dropped", "placed_outside",
+                 "timed_out_moving", "stalled")
 CONTACT_CLASSES = ("error", "never_touched", "left_behind", "timed_out_moving", "stalled")
 FAILURE_CLASSES = tuple(dict.fromkeys(GRASP_CLASSES + CONTACT_CLASSES))
 
@@ -52,6 +53,7 @@ class FailureThresholds:
     window: int = 10  # steps the "still moving" test looks at
     at_rest: float = 0.0005  # m per step below which the object counts as lying still
     apart: float = 0.06  # m between TCP and object beyond which the hand has left the object
+    in_hand: float = 0.03  # m between TCP and object within which a closed hand still holds it
 
 
 @dataclass
@@ -98,9 +100,12 @@ def classify_failure(trace: EpisodeTrace, grasping: bool, error: str | None = No
     fell = ~up[after]
     if fell.any():
         k = first_up + int(np.argmax(fell))  # the first step the carried object was back down
-        # Released by the policy (opened within the step before it came down) or dropped?
+        # Released by the policy (opened within the step before it came down), lowered in the
+        # hand (the TCP came down with it), or dropped (it fell away from the hand)?
         released = not closed[max(first_up, k - 1): k + 1].all()
-        return "placed_outside" if released else "dropped"
+        if released:
+            return "placed_outside"
+        return "set_down_held" if float(np.linalg.norm(tcp[k] - obj[k])) <= th.in_hand else "dropped"
     return "timed_out_moving" if moving else "stalled"
 
 

@@ -40,6 +40,15 @@ def test_dropped_while_still_closed():
     assert classify_failure(trace(still(5, tz=0.02, g=1.0) + lift + fall), grasping=True) == "dropped"
 
 
+def test_set_down_held_when_the_closed_hand_came_down_with_it():
+    """Carried up, then lowered to the table again without opening: the hand, not gravity, put it
+    there (MetaWorld pick-place-wall's policies that ignore a goal in the air)."""
+    lift = [(0.02 + 0.01 * i, 1.0, TABLE + 0.01 * i, 0.0) for i in range(10)]
+    lower = [(0.11 - 0.01 * i, 1.0, TABLE + 0.09 - 0.01 * i, 0.0) for i in range(10)]
+    t = trace(still(5, tz=0.02, g=1.0) + lift + lower + still(5, tz=0.02, g=1.0))
+    assert classify_failure(t, grasping=True) == "set_down_held"
+
+
 def test_placed_outside_when_the_policy_opened():
     lift = [(0.02 + 0.01 * i, 1.0, TABLE + 0.01 * i, 0.0) for i in range(10)]
     release = [(0.12, 0.0, TABLE + 0.09, 0.0), *still(10, tz=0.12, g=0.0, oz=TABLE)]
