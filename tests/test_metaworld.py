@@ -632,3 +632,27 @@ def test_eval_defaults_to_the_view_the_checkpoint_was_trained_in(demos, checkpoi
                  "--out", str(out)]) == 0
     assert json.loads(out.read_text())["extra"]["view"] == "corner2"
     assert "does not say which view" in capsys.readouterr().err
+
+
+def test_the_sensitivity_probe_moves_the_object_the_expert_sees(checkpoint, capsys):
+    """scripts/metaworld_sensitivity.py: the object really moves in the scene (MetaWorld's expert,
+    a P-controller with gain 10 at action scale 0.01, answers a 1-2 cm shift with 0.1 m/m), and
+    every figure of the checkpoint's is finite."""
+    import importlib.util
+
+    from sgdapp.app.seeds import eval_seeds
+    from sgdapp.policy.inference import Policy
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "metaworld_sensitivity.py"
+    spec = importlib.util.spec_from_file_location("mw_sensitivity", path)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    env = MetaWorldEnv("push", MetaWorldConfig())
+    try:
+        row = probe.probe_scene(env, Policy.from_checkpoint(checkpoint, device="cpu"), eval_seeds(0, 1)[0], 0.05)
+    finally:
+        env.close()
+    assert row is not None and abs(row["expert_gain"] - 0.1) < 0.005
+    assert all(np.isfinite(v) for v in row.values()) and row["shift2"] > 0 and row["resample"] >= 0
+    assert probe.main(["--ckpt", str(checkpoint), "--task", "push", "--episodes", "1", "--seed", "0"]) == 0
+    assert "of the expert's gain" in capsys.readouterr().out
