@@ -104,8 +104,10 @@ class _PooledMLP(torch.autograd.Function):
 class PointEncoder(nn.Module):
     """Per-point MLP (with LayerNorm) -> max-pool over points -> linear -> LayerNorm."""
 
-    def __init__(self, n_categories: int, dims: tuple[int, ...], out_dim: int, layernorm: bool = True):
+    def __init__(self, n_categories: int, dims: tuple[int, ...], out_dim: int, layernorm: bool = True,
+                 point_scale: float = 1.0):
         super().__init__()
+        self.point_scale = float(point_scale)
         self.xyz = nn.Linear(3, dims[0])
         self.label = nn.Embedding(n_categories, dims[0])
         nn.init.normal_(self.label.weight, std=0.5)
@@ -170,6 +172,8 @@ class PointEncoder(nn.Module):
         """points (..., N, 3) float, labels (..., N) long -> (..., out_dim)."""
         lead, n = points.shape[:-2], points.shape[-2]
         p, lab = points.reshape(-1, n, 3), labels.reshape(-1, n)
+        if self.point_scale != 1.0:
+            p = p * self.point_scale
         if torch.is_grad_enabled():
             x = _PooledMLP.apply(self, p, lab, *self.mlp_params())
         else:
