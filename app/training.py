@@ -127,10 +127,11 @@ def prepare_frames(
     cfg.validate()
     if first.get("labels") is None:
         log("warning: the episodes have no masks; every point is background (run `sgdapp mask` first)")
-    key = cache_key(cfg.sgp, cfg.use_delta_yaw, seed, [f"{e.id}:{e.sha256}" for e in entries])
+    key = cache_key(cfg.sgp, cfg.use_delta_yaw, seed, [f"{e.id}:{e.sha256}" for e in entries],
+                    cfg.augment.cloud_draws)
     path = Path(dataset) / CACHE_DIR / f"{key}.npz"
     frames = load_frames(path)
-    if frames is not None and frames.n_episodes >= len(entries):  # runs of frames: at least one each
+    if frames is not None and frames.n_episodes >= len(entries) * cfg.augment.cloud_draws:  # runs: >= 1 each
         log(f"point clouds: cached ({path})")
         return frames
 

@@ -137,10 +137,17 @@ class AugmentConfig:
     """Uniform yaw range in radians; the paper draws from [0, 2pi)."""
     translate: float = 0.0
     """Half-width (metres) of a uniform jitter of points and h together; 0 = off."""
+    cloud_draws: int = 1
+    """SGP point samples drawn per recorded frame for training, each kept as a copy of its episode.
+    Category sampling draws a random subset of each large category (table, arm, wall), and the
+    encoder's output moves more between two draws of one frame than when the object moves 2 cm
+    (scripts/metaworld_sensitivity.py); with one draw per frame the network can fit each frame's
+    particular draw. More draws show it the same scene under different draws."""
 
     def validate(self) -> None:
         _check(self.yaw_range[0] <= self.yaw_range[1], "yaw_range must be (low, high)")
         _check(self.translate >= 0, "translate must be >= 0")
+        _check(self.cloud_draws >= 1, "cloud_draws must be >= 1")
 
 
 @dataclass

@@ -89,31 +89,34 @@ def build_frames(
     """Run SGP on every frame of every episode (deterministic for a seed).
 
     `episodes` may be a lazy iterable, so a loader can decode one episode at a time; the
-    progress callback gets (episodes done, frames done).
+    progress callback gets (episodes done, frames done). With `augment.cloud_draws` = D each
+    episode comes out D times in a row, each copy with its own draw of the point sample.
     """
     rng = np.random.default_rng(seed)
     pts, labs, hs, rots, origins, acts, starts = [], [], [], [], [], [], [0]
     for e, ep in enumerate(episodes):
         T = check_episode(ep, e)
-        acts.append(_episode_actions(ep, cfg.use_delta_yaw))
+        actions = _episode_actions(ep, cfg.use_delta_yaw)
         labels = ep.get("labels")
         K = np.asarray(ep["K"])
-        for t in range(T):
-            try:
-                c = observation_cloud(
-                    ep["depth"][t], None if labels is None else labels[t], K, ep["T_base_camera"][t], ep["h"][t],
-                    cfg.sgp, rng,
-                )
-            except EmptyCloudError as exc:
-                raise EmptyCloudError(f"episode {e}, frame {t}: {exc}") from exc
-            except PolicyInputError as exc:
-                raise PolicyInputError(f"episode {e}, frame {t}: {exc}") from exc
-            pts.append(c.points)
-            labs.append(c.labels.astype(np.uint8))
-            hs.append(c.h)
-            rots.append(c.rotation)
-            origins.append(c.origin)
-        starts.append(starts[-1] + T)
+        for _ in range(cfg.augment.cloud_draws):  # each draw of the episode is an episode of its own
+            acts.append(actions)
+            for t in range(T):
+                try:
+                    c = observation_cloud(
+                        ep["depth"][t], None if labels is None else labels[t], K, ep["T_base_camera"][t],
+                        ep["h"][t], cfg.sgp, rng,
+                    )
+                except EmptyCloudError as exc:
+                    raise EmptyCloudError(f"episode {e}, frame {t}: {exc}") from exc
+                except PolicyInputError as exc:
+                    raise PolicyInputError(f"episode {e}, frame {t}: {exc}") from exc
+                pts.append(c.points)
+                labs.append(c.labels.astype(np.uint8))
+                hs.append(c.h)
+                rots.append(c.rotation)
+                origins.append(c.origin)
+            starts.append(starts[-1] + T)
         if progress is not None:
             progress(e + 1, starts[-1])
     if len(starts) == 1:
@@ -201,12 +204,12 @@ def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angle
     return Normalizer(hn, MinMax.fit(torch.cat(acts).numpy()))
 
 
-def cache_key(sgp: SGPConfig, use_delta_yaw: bool, seed: int, episode_ids: Sequence[str]) -> str:
+def cache_key(sgp: SGPConfig, use_delta_yaw: bool, seed: int, episode_ids: Sequence[str], draws: int = 1) -> str:
     """A short hash of everything a cached Frames depends on."""
-    blob = json.dumps(
-        {"v": CACHE_VERSION, "sgp": asdict(sgp), "yaw": use_delta_yaw, "seed": seed, "episodes": list(episode_ids)},
-        sort_keys=True,
-    )
+    what = {"v": CACHE_VERSION, "sgp": asdict(sgp), "yaw": use_delta_yaw, "seed": seed, "episodes": list(episode_ids)}
+    if draws != 1:  # one draw keeps the keys of caches written before draws existed
+        what["draws"] = draws
+    blob = json.dumps(what, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -68,6 +68,28 @@ def test_normaliser_covers_the_augmented_actions():
     assert n.action.low[3] == 0.0 and n.action.high[3] == 1.0
 
 
+def test_cloud_draws_repeat_each_episode_with_its_own_point_sample():
+    """augment.cloud_draws = 3: every episode three times, same h and actions, another draw of the
+    large categories' points each time; the first draw is the one-draw build (same caches)."""
+    eps = [reach_episode(i, steps=10) for i in range(2)]
+    one, three = tiny(), tiny()
+    three.augment.cloud_draws = 3
+    f1, f3 = build_frames(eps, one), build_frames(eps, three)
+    assert f3.n_episodes == 3 * f1.n_episodes and len(f3.points) == 3 * len(f1.points)
+    np.testing.assert_array_equal(f3.points[:10], f1.points[:10])  # episode 0, first draw
+    for d in range(3):
+        copy = slice(10 * d, 10 * d + 10)
+        np.testing.assert_array_equal(f3.h[copy], f1.h[:10])
+        np.testing.assert_array_equal(f3.action[copy], f1.action[:10])
+    assert not np.array_equal(f3.points[10:20], f3.points[:10])  # another draw of the same frames
+    obs = make_samples(f3, three).obs_index
+    copy_of = np.searchsorted(f3.episode_start, obs, side="right")  # the episode copy of each observed frame
+    assert (copy_of == copy_of[:, -1:]).all()  # no sample joins two copies
+    with pytest.raises(ConfigError, match="cloud_draws"):
+        three.augment.cloud_draws = 0
+        three.validate()
+
+
 def test_model_shapes():
     cfg = tiny()
     m = PointCloudDiffusionNet(cfg)
