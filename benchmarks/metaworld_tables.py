@@ -80,16 +80,20 @@ VARIANTS = {
         flags_of=lambda task: ((f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}",)
                                if TASKS[task].fixed else ()),
     ),
+    "sgd-ps10": Variant("sgd", "SGD, points x10 into the encoder", flags=("--set=model.point_scale=10",)),
 }
 """paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
 BASELINES = ("sgd", "dp3", "dp3-crop", "dp3-crop-px1")
 """What main, region and camera compare (`--presets` picks among them). dp3-crop-px1 is dp3-crop without sgdapp's
 2-pixel stride, which under uniform sampling thins the 128x128 frame's few object pixels too."""
-STUDIES = ("sgd-fixed-bg",)
+STUDIES = ("sgd-fixed-bg", "sgd-ps10")
 """Main-table variants of our own method, on the tasks they apply to: `sgd-fixed-bg` trains sgd with
 the bodies that never move (`TaskSpec.fixed`: pick-place-wall's wall, stick-pull's thermos,
 sweep-into's goal) as background, to test whether such a body's share of the points becomes the
-landmark the policy steers by."""
+landmark the policy steers by. `sgd-ps10` trains sgd with `model.point_scale=10`: the points enter
+the encoder in decimetres, so an object a few cm from the gripper moves its first layer as much
+as its label does (at 1 the policy corrected a sideways offset with 1% of the expert's gain;
+scripts/metaworld_sensitivity.py)."""
 
 
 EXPERT = "expert"
