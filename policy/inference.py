@@ -121,8 +121,9 @@ class Policy:
         return out
 
     @torch.no_grad()
-    def predict(self, history: Sequence[Observation]) -> np.ndarray:
-        """The whole predicted horizon (H, action_dim), base frame: [dx, dy, dz, gripper, (dyaw)]."""
+    def condition(self, history: Sequence[Observation]) -> torch.Tensor:
+        """The vector the diffusion head is conditioned on (1, cond_dim), from the clouds of
+        `history` (kept in `last_clouds`)."""
         clouds = self.clouds(history)
         dev = self.device
         pts = torch.from_numpy(np.stack([c.points for c in clouds]))[None]
@@ -134,7 +135,13 @@ class Policy:
             pts, h = in_current_frame(pts, h, rot, org)
         pts = pts.to(dev)
         h = self.normalizer.h.normalize(h.to(dev))
-        cond = self.model.condition(pts, lab, h)
+        return self.model.condition(pts, lab, h)
+
+    @torch.no_grad()
+    def predict(self, history: Sequence[Observation]) -> np.ndarray:
+        """The whole predicted horizon (H, action_dim), base frame: [dx, dy, dz, gripper, (dyaw)]."""
+        cond = self.condition(history)
+        clouds = self.last_clouds
         act = self.normalizer.action.unnormalize(self.model.sample(cond, self.gen, self.sampler))[0].cpu().numpy()
         act = act.astype(np.float64)
         act[:, :3] = act[:, :3] @ clouds[-1].rotation.T.astype(np.float64)  # reference -> base frame

@@ -26,10 +26,8 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
-import torch
 from sgdapp.app.provenance import trained_view
 from sgdapp.app.seeds import eval_seeds
-from sgdapp.policy.data import in_current_frame
 from sgdapp.policy.inference import Policy
 from sgdapp.sim.metaworld.env import MetaWorldEnv, view_config
 
@@ -82,22 +80,11 @@ def observation(env: MetaWorldEnv, state: SimState, offset: np.ndarray) -> dict:
     return {"depth": o.depth, "labels": o.labels, "K": o.K, "T_base_camera": o.T_base_camera, "h": o.h}
 
 
-@torch.no_grad()
 def conditioning(policy: Policy, history: Sequence[dict], seed: int = 0) -> np.ndarray:
     """The vector the diffusion head is conditioned on, for a fresh draw of the point sample."""
     policy.seed = seed
     policy.reset()
-    clouds = policy.clouds(history)
-    pts = torch.from_numpy(np.stack([c.points for c in clouds]))[None]
-    lab = torch.from_numpy(np.stack([c.labels for c in clouds]))[None]
-    h = torch.from_numpy(np.stack([c.h for c in clouds]))[None]
-    if policy.cfg.history_frame == "current":
-        rot = torch.from_numpy(np.stack([c.rotation for c in clouds]).astype(np.float32))[None]
-        org = torch.from_numpy(np.stack([c.origin for c in clouds]).astype(np.float32))[None]
-        pts, h = in_current_frame(pts, h, rot, org)
-    cond = policy.model.condition(pts.to(policy.device), lab.to(policy.device),
-                                  policy.normalizer.h.normalize(h.to(policy.device)))
-    return cond[0].cpu().numpy().ravel()
+    return policy.condition(history)[0].cpu().numpy().ravel()
 
 
 def first_action(policy: Policy, history: Sequence[dict]) -> np.ndarray:

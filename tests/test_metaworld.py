@@ -262,7 +262,6 @@ def test_hold_keeps_the_expert_recording_past_the_first_success(demos, tmp_path)
         record_demos("push", tmp_path / "bad", n=1, hold=-1)
 
 
-
 @pytest.fixture(scope="module")
 def checkpoint(demos, tmp_path_factory):
     from sgdapp.app.cli import main

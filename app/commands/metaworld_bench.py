@@ -82,8 +82,6 @@ def cmd_record(args: argparse.Namespace) -> int:
     _check_task(args.task, mw)
     if args.demos < 1:
         raise CliError("--demos must be at least 1")
-    if args.hold < 0:
-        raise CliError("--hold must be at least 0 steps")
     try:
         rep = run.record_demos(args.task, args.out, n=args.demos, first_seed=args.first_seed,
                                config=mw.view_config(args.view, args.task), hold=args.hold)
