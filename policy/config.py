@@ -226,7 +226,7 @@ class PolicyConfig:
             top.setdefault("history_frame", "own")  # what every checkpoint before the field was trained with
             cfg = cls(
                 sgp=_build(SGPConfig, data.get("sgp", {})),
-                model=_build(ModelConfig, data.get("model", {})),
+                model=_build(ModelConfig, _with_defaults(data.get("model", {}), point_scale=1.0)),
                 diffusion=_build(DiffusionConfig, data.get("diffusion", {})),
                 augment=_build(AugmentConfig, data.get("augment", {})),
                 **_checked_fields(cls, top, skip=("sgp", "model", "diffusion", "augment")),
@@ -284,6 +284,11 @@ def _kind_name(default: Any) -> str:
         return f"a list of {type(default[0]).__name__}" if default else "a list"
     name = type(default).__name__
     return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
+
+
+def _with_defaults(section: Any, **before: Any) -> Any:
+    """A section with the values that checkpoints written before a field existed were trained with."""
+    return {**before, **section} if isinstance(section, dict) else section
 
 
 def _build(cls: type, data: dict[str, Any]) -> Any:

@@ -140,3 +140,15 @@ def test_a_config_written_before_history_frame_existed_keeps_its_own_frames():
     assert data["history_frame"] == "current"  # the default for new policies
     del data["history_frame"]
     assert PolicyConfig.from_dict(data).history_frame == "own"
+
+
+def test_a_config_written_before_point_scale_existed_loads_unscaled():
+    from sgdapp.policy.config import PolicyConfig
+    from sgdapp.policy.presets import make_config
+
+    cfg = make_config()
+    cfg.model.point_scale = 10.0
+    data = cfg.to_dict()
+    assert PolicyConfig.from_dict(data).model.point_scale == 10.0
+    del data["model"]["point_scale"]
+    assert PolicyConfig.from_dict(data).model.point_scale == 1.0

@@ -198,3 +198,22 @@ def test_onnx_sampler_of_the_old_checkpoint_is_its_torch_chain():
     ref = load_file(str(OLD_CKPT / "reference.safetensors"))
     noise, cond = ref["noise"][:1], ref["cond"][:1]
     torch.testing.assert_close(fast(noise, cond), model.ddim(noise, cond), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("grad", [True, False])
+def test_point_scale_is_the_same_encoder_on_scaled_points(grad):
+    """`point_scale` multiplies the points before the first layer, in the training pass (the
+    fast path) and the inference pass alike: the same weights on points x s give the same code."""
+    from sgdapp.policy.network.encoder import PointEncoder
+
+    torch.manual_seed(0)
+    scaled = PointEncoder(3, (16, 32), 8, point_scale=10.0).double()
+    plain = PointEncoder(3, (16, 32), 8).double()
+    plain.load_state_dict(scaled.state_dict())
+    g = torch.Generator().manual_seed(2)
+    pts = torch.randn(4, 32, 3, generator=g, dtype=torch.float64) * 0.05
+    lab = torch.randint(0, 3, (4, 32), generator=g)
+    with torch.set_grad_enabled(grad):
+        a, b = scaled(pts, lab), plain(pts * 10.0, lab)
+        assert torch.allclose(a, b, atol=1e-12)
+        assert not torch.allclose(a, plain(pts, lab), atol=1e-3)  # the scale is not a no-op
