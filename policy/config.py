@@ -222,8 +222,8 @@ class PolicyConfig:
                 f"checkpoint config has format_version {version!r}; this sgdapp reads {FORMAT_VERSION}"
             )
         try:
-            top = {k: v for k, v in data.items() if k not in ("sgp", "model", "diffusion", "augment")}
-            top.setdefault("history_frame", "own")  # what every checkpoint before the field was trained with
+            top = _with_defaults({k: v for k, v in data.items() if k not in ("sgp", "model", "diffusion", "augment")},
+                                 history_frame="own")
             cfg = cls(
                 sgp=_build(SGPConfig, data.get("sgp", {})),
                 model=_build(ModelConfig, _with_defaults(data.get("model", {}), point_scale=1.0)),
