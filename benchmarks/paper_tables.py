@@ -7,7 +7,7 @@
 1. main: success with 10 demos, presets `sgd` and `dp3`, and `dp3-crop`, every task (k = 1,
    nominal camera).
 2. ablations: `no-cat`, `base-frame`, `no-aug` (k = 1 and k = 4).
-3. region: object start region scale k = 1, 2, 4, 6 for pick-place, push and sweep-into,
+3. region: object start region scale k = 1, 2, 4, 6 for every task (shelf-place since 2026-12-25),
    `sgd` against `dp3` and `dp3-crop` (demos always come from k = 1, the "demonstrated region").
 4. camera: six offsets of the camera, `sgd` against `dp3` and `dp3-crop`. Both back-project with
    the moved camera's true extrinsics; `uncalibrated` runs the same offsets with the policy
@@ -79,8 +79,8 @@ CAMERA_OFFSETS = {
     "ry+12deg": (0, 0, 0, 0, 12, 0),
     "rz+15deg": (0, 0, 0, 0, 0, 15),
 }
-REGION_TASKS = ("pick-place", "push", "sweep-into")
 ALL_TASKS = ("pick-place", "push", "sweep-into", "shelf-place")
+REGION_TASKS = ALL_TASKS  # the skill bar asks for every task at k = 6
 
 # DP3's workspace crop on the stand-in, base frame, metres (x0, y0, z0, x1, y1, z1): the xy of
 # sim/workspace.py's TABLE_WORKSPACE, z up to its 0.45. z starts at 1 mm: the table top renders

@@ -88,6 +88,10 @@ class ModelConfig:
     """Points (metres, reference frame) are multiplied by this before the point encoder. The object
     a gripper-centred policy grasps lies a few cm from the origin, where the first layer's x, y, z
     terms are a few percent of its label embedding's; at 1 the encoder barely resolves a cm."""
+    point_radius: float = 0.0
+    """0: `point_scale` is one gain everywhere. R > 0 (metres): the gain falls off with distance r
+    from the gripper as 1 / (1 + r / R), so the grasp is seen at `point_scale` while a start far
+    outside the demos' region enters no farther than `point_scale` x R (`PointEncoder.scaled`)."""
     h_dims: tuple[int, ...] = (64, 64)
     down_dims: tuple[int, ...] = (128, 256)
     kernel_size: int = 3
@@ -97,6 +101,7 @@ class ModelConfig:
     def validate(self) -> None:
         _check(len(self.encoder_dims) >= 1 and all(d > 0 for d in self.encoder_dims), "bad encoder_dims")
         _check(self.point_scale > 0, "point_scale must be > 0")
+        _check(self.point_radius >= 0, "point_radius must be >= 0 (0: no fall-off)")
         _check(len(self.down_dims) >= 1 and all(d > 0 for d in self.down_dims), "bad down_dims")
         _check(self.kernel_size % 2 == 1, "kernel_size must be odd")
         _check(all(d % self.n_groups == 0 for d in self.down_dims), "down_dims must divide by n_groups")

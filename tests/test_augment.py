@@ -152,3 +152,13 @@ def test_a_config_written_before_point_scale_existed_loads_unscaled():
     assert PolicyConfig.from_dict(data).model.point_scale == 10.0
     del data["model"]["point_scale"]
     assert PolicyConfig.from_dict(data).model.point_scale == 1.0
+
+
+def test_point_radius_defaults_to_one_gain_and_rejects_negative():
+    from sgdapp.policy.config import ConfigError, PolicyConfig
+
+    cfg = PolicyConfig()
+    assert cfg.model.point_radius == 0.0  # older checkpoints, without the field, load as they trained
+    cfg.model.point_radius = -0.1
+    with pytest.raises(ConfigError, match="point_radius"):
+        cfg.validate()

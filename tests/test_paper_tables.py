@@ -43,13 +43,15 @@ def test_main_region_and_camera_plan_dp3_crop_beside_dp3(pt):
         assert f"main/pick-place_{preset}_s0_k=1" in keys and f"main/shelf-place_{preset}_s0_k=1" in keys
         assert f"region/pick-place_{preset}_s0_k=4" in keys
         assert f"camera/pick-place_{preset}_s0_camera-tx+8cm" in keys
-    assert not any(c.task == "shelf-place" for c in cells if c.experiment == "region")
+    assert "region/shelf-place_sgd_s0_k=4" in keys  # every task is scored outside the demonstrated region
     only = [c for c in cells if c.preset in ["dp3-crop"] and c.experiment != "camera"]  # --presets dp3-crop
     assert sorted(c.key for c in only) == [
         "main/pick-place_dp3-crop_s0_k=1",
         "main/shelf-place_dp3-crop_s0_k=1",
         "region/pick-place_dp3-crop_s0_k=1",
         "region/pick-place_dp3-crop_s0_k=4",
+        "region/shelf-place_dp3-crop_s0_k=1",
+        "region/shelf-place_dp3-crop_s0_k=4",
     ]
     budget = pt.Budget(3000, 64, train_args=BUDGET_ARGS)
     crop = pt.Cell("main", "push", "dp3-crop", 0, "k=1").path(budget, Path("/r"))

@@ -217,3 +217,29 @@ def test_point_scale_is_the_same_encoder_on_scaled_points(grad):
         a, b = scaled(pts, lab), plain(pts * 10.0, lab)
         assert torch.allclose(a, b, atol=1e-12)
         assert not torch.allclose(a, plain(pts, lab), atol=1e-3)  # the scale is not a no-op
+
+
+@pytest.mark.parametrize("grad", [True, False])
+def test_point_radius_compresses_far_points_and_keeps_the_near_gain(grad):
+    """With `point_radius` R the encoder sees p * s / (1 + |p| / R): about x s at the grasp, the same
+    direction everywhere, distances in the same order, and nothing farther than s * R; training
+    and inference passes see the same transformed points."""
+    from sgdapp.policy.network.encoder import PointEncoder
+
+    torch.manual_seed(0)
+    enc = PointEncoder(3, (16, 32), 8, point_scale=10.0, point_radius=0.1).double()
+    plain = PointEncoder(3, (16, 32), 8).double()
+    plain.load_state_dict(enc.state_dict())
+    f64 = torch.float64
+    near, far = torch.tensor([[0.001, 0.0, 0.0]], dtype=f64), torch.tensor([[3.0, 4.0, 0.0]], dtype=f64)
+    assert torch.allclose(enc.scaled(near), near * 10.0 / 1.01)
+    assert torch.allclose(enc.scaled(far), far / 5.0 * (10.0 * 5.0 / 51.0))  # |p| = 5 m -> 50/51 of s * R
+    ray = torch.linspace(0, 5, 200, dtype=f64)[:, None] * torch.tensor([[0.6, 0.0, 0.8]], dtype=f64)
+    radii = torch.linalg.vector_norm(enc.scaled(ray), dim=-1)
+    assert torch.all(radii.diff() > 0) and radii.max() < 10.0 * 0.1
+    g = torch.Generator().manual_seed(2)
+    pts = torch.randn(4, 32, 3, generator=g, dtype=torch.float64) * 0.3
+    lab = torch.randint(0, 3, (4, 32), generator=g)
+    with torch.set_grad_enabled(grad):
+        assert torch.allclose(enc(pts, lab), plain(enc.scaled(pts), lab), atol=1e-12)
+    assert torch.equal(PointEncoder(3, (16, 32), 8, point_scale=10.0).scaled(pts), pts * 10.0)  # R = 0: one gain

@@ -48,7 +48,7 @@ class PointCloudDiffusionNet(nn.Module):
         self.cfg = cfg
         m = cfg.model
         self.points = PointEncoder(cfg.sgp.n_categories, m.encoder_dims, m.encoder_out, m.encoder_layernorm,
-                                   m.point_scale)
+                                   m.point_scale, m.point_radius)
         self.h = HEncoder(cfg.h_dim, m.h_dims)
         self.cond_dim = cfg.n_obs_steps * (m.encoder_out + m.h_dims[-1])
         self.unet = TemporalUNet(

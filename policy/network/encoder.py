@@ -105,9 +105,10 @@ class PointEncoder(nn.Module):
     """Per-point MLP (with LayerNorm) -> max-pool over points -> linear -> LayerNorm."""
 
     def __init__(self, n_categories: int, dims: tuple[int, ...], out_dim: int, layernorm: bool = True,
-                 point_scale: float = 1.0):
+                 point_scale: float = 1.0, point_radius: float = 0.0):
         super().__init__()
         self.point_scale = float(point_scale)
+        self.point_radius = float(point_radius)
         self.xyz = nn.Linear(3, dims[0])
         self.label = nn.Embedding(n_categories, dims[0])
         nn.init.normal_(self.label.weight, std=0.5)
@@ -168,12 +169,20 @@ class PointEncoder(nn.Module):
                 out += [layer.weight, layer.bias]
         return out
 
+    def scaled(self, points: torch.Tensor) -> torch.Tensor:
+        """The points as the first layer sees them: x `point_scale`, and with a `point_radius` R
+        the gain falls off with distance r from the origin as 1 / (1 + r / R), so a point far from
+        the gripper enters at most `point_scale` x R from it, in the same direction (r' grows with r)."""
+        if self.point_radius > 0:
+            r = torch.linalg.vector_norm(points, dim=-1, keepdim=True)
+            return points * (self.point_scale / (1.0 + r / self.point_radius))
+        return points * self.point_scale if self.point_scale != 1.0 else points
+
     def forward(self, points: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """points (..., N, 3) float, labels (..., N) long -> (..., out_dim)."""
         lead, n = points.shape[:-2], points.shape[-2]
         p, lab = points.reshape(-1, n, 3), labels.reshape(-1, n)
-        if self.point_scale != 1.0:
-            p = p * self.point_scale
+        p = self.scaled(p)
         if torch.is_grad_enabled():
             x = _PooledMLP.apply(self, p, lab, *self.mlp_params())
         else:

@@ -64,10 +64,24 @@ exec ../../../.venv/bin/python ../../eval_table.py \
   "6000 steps, n_action_steps 3: sweep-into at k 6, training seed 2=sweep6k_s2_s2_k6_a3.json" \
   "6000 steps, n_action_steps 1: shelf-place at k 6, training seed 1=shelf6k_s1_s1_k6_a1.json" \
   "6000 steps, n_action_steps 1: shelf-place at k 6, training seed 2=shelf6k_s2_s2_k6_a1.json" \
+  "6000 steps, n_action_steps 3, diagnostic: pick-place at k 1=pick6k_s0_dev99_k1_a3.json" \
   "6000 steps, n_action_steps 1, diagnostic: pick-place at k 1=pick6k_s0_dev99_k1_a1.json" \
-  "6000 steps, point_scale 10, diagnostic: pick-place at k 6=pick6k_s0_dev99_k6_ps10.json" \
   "6000 steps, point_scale 10, diagnostic: pick-place at k 1=pick6k_s0_dev99_k1_ps10.json" \
+  "6000 steps, point_scale 10, diagnostic: pick-place at k 6=pick6k_s0_dev99_k6_ps10.json" \
+  "6000 steps, n_action_steps 3, diagnostic: push at k 1=push6k_s0_dev99_k1_a3.json" \
   "6000 steps, n_action_steps 1, diagnostic: push at k 1=push6k_s0_dev99_k1_a1.json" \
-  "6000 steps, point_scale 10, diagnostic: push at k 6=push6k_s0_dev99_k6_ps10.json" \
   "6000 steps, point_scale 10, diagnostic: push at k 1=push6k_s0_dev99_k1_ps10.json" \
+  "6000 steps, point_scale 10, diagnostic: push at k 6=push6k_s0_dev99_k6_ps10.json" \
+  "6000 steps, n_action_steps 3, diagnostic: sweep-into at k 1=sweep6k_s0_dev99_k1_a3.json" \
+  "6000 steps, n_action_steps 1, diagnostic: sweep-into at k 1=sweep6k_s0_dev99_k1_a1.json" \
+  "6000 steps, point_scale 10, diagnostic: sweep-into at k 1=sweep6k_s0_dev99_k1_ps10.json" \
+  "6000 steps, point_scale 10, diagnostic: sweep-into at k 6=sweep6k_s0_dev99_k6_ps10.json" \
+  "6000 steps, n_action_steps 3, diagnostic: shelf-place at k 1=shelf6k_s0_dev99_k1_a3.json" \
+  "6000 steps, n_action_steps 1, diagnostic: shelf-place at k 1=shelf6k_s0_dev99_k1_a1.json" \
+  "6000 steps, point_scale 10, diagnostic: shelf-place at k 1=shelf6k_s0_dev99_k1_ps10.json" \
+  "6000 steps, point_scale 10, diagnostic: shelf-place at k 6=shelf6k_s0_dev99_k6_ps10.json" \
+  "6000 steps, n_action_steps 1, diagnostic: sweep-into at k 6, training seed 1=sweep6k_s1_dev99_k6_a1.json" \
+  "6000 steps, n_action_steps 1, diagnostic: sweep-into at k 6, training seed 2=sweep6k_s2_dev99_k6_a1.json" \
+  "6000 steps, point_scale 10, diagnostic: sweep-into at k 6, training seed 1=sweep6k_s1_dev99_k6_ps10.json" \
+  "6000 steps, point_scale 10, diagnostic: sweep-into at k 6, training seed 2=sweep6k_s2_dev99_k6_ps10.json" \
   --out ../skill.md
