@@ -87,9 +87,9 @@ BASELINES = ("sgd", "dp3", "dp3-crop", "dp3-crop-px1")
 """What main, region and camera compare (`--presets` picks among them). dp3-crop-px1 is dp3-crop without sgdapp's
 2-pixel stride, which under uniform sampling thins the 128x128 frame's few object pixels too."""
 STUDIES = ("sgd-fixed-bg", "sgd-ps10")
-"""Main-table variants of our own method, on the tasks they apply to: `sgd-fixed-bg` trains sgd with
-the bodies that never move (`TaskSpec.fixed`: pick-place-wall's wall, stick-pull's thermos,
-sweep-into's goal) as background, to test whether such a body's share of the points becomes the
+"""Variants of our own method, in the main table and the region study, on the tasks they apply to:
+`sgd-fixed-bg` trains sgd with the bodies that never move (`TaskSpec.fixed`: pick-place-wall's wall,
+stick-pull's thermos, sweep-into's goal) as background, to test whether such a body's share of the points becomes the
 landmark the policy steers by. `sgd-ps10` trains sgd with `model.point_scale=10`: the points enter
 the encoder in decimetres, so an object a few cm from the gripper moves its first layer as much
 as its label does (at 1 the policy corrected a sideways offset with 1% of the expert's gain;
@@ -128,7 +128,7 @@ def _plan(experiments: list[str], tasks: list[str], seeds: list[int], region_sca
                               if applies(p, task)]
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
-                              for k in region_scales if k != 1.0 for p in BASELINES]
+                              for k in region_scales if k != 1.0 for p in (*BASELINES, *STUDIES) if applies(p, task)]
                 elif exp == "camera" and task in REGION_TASKS:
                     cells += [Cell(exp, task, p, seed, f"camera:{name}", camera_offset=off)
                               for name, off in CAMERA_OFFSETS.items() for p in BASELINES]

@@ -468,6 +468,7 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     keys = {c.key for c in bench.plan(["main", "region", "camera"], ["push", "hand-insert"], [0], [4.0])}
     assert {"main/push_dp3-crop_s0_k=1", "main/hand-insert_dp3-crop_s0_k=1", "region/push_dp3-crop_s0_k=4"} <= keys
     assert {"main/push_dp3_s0_k=1", "main/push_sgd_s0_k=1", "region/push_dp3_s0_k=4"} <= keys
+    assert "region/push_sgd-ps10_s0_k=4" in keys  # a study of our method is scored outside the region too
     # the camera study compares the same baselines, the paper's cropped DP3 among them
     assert {"camera/push_sgd_s0_camera-tx+8cm", "camera/push_dp3-crop-px1_s0_camera-tx+8cm"} <= keys
     assert not any(k.startswith(("camera/hand-insert", "region/hand-insert")) for k in keys)
