@@ -254,7 +254,7 @@ def test_encoder_winner_shortcut_matches_full_gradients():
     (enc(pts, lab) * w).sum().backward()
     fast = [p.grad.clone() for p in enc.parameters()]
     enc.zero_grad()
-    full = enc.out_norm(enc.project(enc.per_point(pts * enc.point_scale, lab).amax(dim=1)))
+    full = enc.out_norm(enc.project(enc.per_point(enc.scaled(pts), lab).amax(dim=1)))
     (full * w).sum().backward()
     for a, p in zip(fast, enc.parameters(), strict=True):
         torch.testing.assert_close(a, p.grad)

@@ -110,7 +110,7 @@ def _full_encoder(monkeypatch):
 
     def forward(self, points, labels):
         lead, n = points.shape[:-2], points.shape[-2]
-        x = self.per_point(points.reshape(-1, n, 3) * self.point_scale, labels.reshape(-1, n)).amax(dim=1)
+        x = self.per_point(self.scaled(points.reshape(-1, n, 3)), labels.reshape(-1, n)).amax(dim=1)
         return self.out_norm(self.project(x)).reshape(*lead, -1)
 
     monkeypatch.setattr(PointEncoder, "forward", forward)
