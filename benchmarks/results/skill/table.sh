@@ -88,4 +88,10 @@ exec ../../../.venv/bin/python ../../eval_table.py \
   "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: sweep-into at k 6, training seed 1=sweep6k_s1_dev99_k6_ps10r01.json" \
   "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: sweep-into at k 6, training seed 2=sweep6k_s2_dev99_k6_ps10r01.json" \
   "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: shelf-place at k 6=shelf6k_s0_dev99_k6_ps10r01.json" \
+  "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: pick-place at k 6=pick6k_s0_dev99_k6_ps10r01.json" \
+  "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: push at k 6=push6k_s0_dev99_k6_ps10r01.json" \
+  "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: pick-place at k 1=pick6k_s0_dev99_k1_ps10r01.json" \
+  "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: push at k 1=push6k_s0_dev99_k1_ps10r01.json" \
+  "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: sweep-into at k 1=sweep6k_s0_dev99_k1_ps10r01.json" \
+  "6000 steps, point_scale 10, point_radius 0.1 m, diagnostic: shelf-place at k 1=shelf6k_s0_dev99_k1_ps10r01.json" \
   --out ../skill.md
