@@ -65,6 +65,8 @@ workspace, as our `dp3-crop` does."""
 PAPER_REGION = {"pick-place": {"sgd": {"1x": 96, "6x": 44}, "dp3": {"1x": 56, "6x": 0}}}
 """The paper's object-region endpoints (success %, demos from the original region); the
 figures between them are not in the paper's text."""
+METRES = ("--set=model.point_scale=1", "--set=model.point_radius=0")
+"""The recipe before rule 4 (2026-12-25): points enter the encoder in metres, with no fall-off."""
 VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True, crop_of=workspace_crop),
     "dp3-crop-px1": Variant(
@@ -76,24 +78,27 @@ VARIANTS = {
     ),
     "sgd-fixed-bg": Variant(
         "sgd",
-        "SGD, fixed bodies as background",
-        flags_of=lambda task: ((f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}",)
+        "SGD in metres, fixed bodies as background",
+        flags_of=lambda task: ((f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}", *METRES)
                                if TASKS[task].fixed else ()),
     ),
-    "sgd-ps10": Variant("sgd", "SGD, points x10 into the encoder", flags=("--set=model.point_scale=10",)),
+    "sgd-metres": Variant("sgd", "SGD, points in metres into the encoder", flags=METRES),
+    "sgd-ps10": Variant("sgd", "SGD, points x10 into the encoder, one gain",
+                        flags=("--set=model.point_scale=10", "--set=model.point_radius=0")),
 }
 """paper_tables' variants with MetaWorld's workspace boxes: names used like presets."""
 BASELINES = ("sgd", "dp3", "dp3-crop", "dp3-crop-px1")
 """What main, region and camera compare (`--presets` picks among them). dp3-crop-px1 is dp3-crop without sgdapp's
 2-pixel stride, which under uniform sampling thins the 128x128 frame's few object pixels too."""
-STUDIES = ("sgd-fixed-bg", "sgd-ps10")
-"""Variants of our own method, in the main table and the region study, on the tasks they apply to:
-`sgd-fixed-bg` trains sgd with the bodies that never move (`TaskSpec.fixed`: pick-place-wall's wall,
-stick-pull's thermos, sweep-into's goal) as background, to test whether such a body's share of the points becomes the
-landmark the policy steers by. `sgd-ps10` trains sgd with `model.point_scale=10`: the points enter
-the encoder in decimetres, so an object a few cm from the gripper moves its first layer as much
-as its label does (at 1 the policy corrected a sideways offset with 1% of the expert's gain;
-scripts/metaworld_sensitivity.py)."""
+STUDIES = ("sgd-metres", "sgd-ps10", "sgd-fixed-bg")
+"""Variants of our own method, in the main table and the region study, on the tasks they apply to.
+`sgd` is the default: points x10 into the encoder with a gain that falls off beyond 0.1 m from the
+gripper (`model.point_scale`, `model.point_radius`; rule 4). `sgd-metres` is the recipe before it, the
+points in metres (at that scale the policy corrected a sideways offset with 1% of the expert's gain;
+scripts/metaworld_sensitivity.py); `sgd-ps10` is x10 with one gain everywhere. `sgd-fixed-bg` trains
+`sgd-metres` with the bodies that never move (`TaskSpec.fixed`: pick-place-wall's wall, stick-pull's
+thermos, sweep-into's goal) as background, to test whether such a body's share of the points becomes
+the landmark the policy steers by."""
 
 
 EXPERT = "expert"
@@ -276,8 +281,10 @@ def markdown(table: dict) -> str:
              "~94 at full resolution), repeated up to 256.", "",
              "`expert` is MetaWorld's scripted policy on the same evaluation scenes, through the same rollout "
              "(no training): the demonstrator whose successful runs are the demos, so the ceiling of what they "
-             "show. `sgd-fixed-bg` (a study, not a baseline) is sgd with the bodies that never move between scenes "
-             "(`TaskSpec.fixed`) trained as background (`--background-labels`).", ""]
+             "show. `sgd` is the default recipe (points x10 into the encoder, the gain falling off beyond 0.1 m "
+             "from the gripper); the studies `sgd-metres` and `sgd-ps10` are the recipes before it (metres; x10 "
+             "with one gain). `sgd-fixed-bg` (a study, not a baseline) is `sgd-metres` with the bodies that never "
+             "move between scenes (`TaskSpec.fixed`) trained as background (`--background-labels`).", ""]
     for exp, rows in table.items():
         params = rows[0].get("params_M")
         extras = sorted({" ".join(r["budget"].get("train_args", [])) for r in rows})

@@ -84,14 +84,17 @@ class ModelConfig:
     encoder_dims: tuple[int, ...] = (64, 128, 256)
     encoder_out: int = 64
     encoder_layernorm: bool = True
-    point_scale: float = 1.0
+    point_scale: float = 10.0
     """Points (metres, reference frame) are multiplied by this before the point encoder. The object
     a gripper-centred policy grasps lies a few cm from the origin, where the first layer's x, y, z
-    terms are a few percent of its label embedding's; at 1 the encoder barely resolves a cm."""
-    point_radius: float = 0.0
+    terms are a few percent of its label embedding's; at 1 the encoder barely resolves a cm.
+    Checkpoints written before the field existed load at 1 (metres), as they were trained."""
+    point_radius: float = 0.1
     """0: `point_scale` is one gain everywhere. R > 0 (metres): the gain falls off with distance r
     from the gripper as 1 / (1 + r / R), so the grasp is seen at `point_scale` while a start far
-    outside the demos' region enters no farther than `point_scale` x R (`PointEncoder.scaled`)."""
+    outside the demos' region enters no farther than `point_scale` x R (`PointEncoder.scaled`).
+    The default 0.1 m was adopted by rule 4 (benchmarks/results/rules/point_radius_rule4.txt);
+    checkpoints written before the field existed load at 0, as they were trained."""
     h_dims: tuple[int, ...] = (64, 64)
     down_dims: tuple[int, ...] = (128, 256)
     kernel_size: int = 3
@@ -231,7 +234,7 @@ class PolicyConfig:
                                  history_frame="own")
             cfg = cls(
                 sgp=_build(SGPConfig, data.get("sgp", {})),
-                model=_build(ModelConfig, _with_defaults(data.get("model", {}), point_scale=1.0)),
+                model=_build(ModelConfig, _with_defaults(data.get("model", {}), point_scale=1.0, point_radius=0.0)),
                 diffusion=_build(DiffusionConfig, data.get("diffusion", {})),
                 augment=_build(AugmentConfig, data.get("augment", {})),
                 **_checked_fields(cls, top, skip=("sgp", "model", "diffusion", "augment")),

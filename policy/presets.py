@@ -11,11 +11,15 @@ from typing import Any
 
 from sgdapp.policy.config import ConfigError, PolicyConfig
 
+METRES: dict[str, Any] = {"point_scale": 1.0, "point_radius": 0.0}
+"""Points enter the encoder in metres. The base-frame presets keep it: their origin is the robot
+base, so a gain that falls off with distance from the gripper has no meaning there."""
+
 METHOD_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "sgd": {"sgp": {"frame": "gripper", "sampling": "category"}, "augment": {"yaw": True}},
-    "dp3": {"sgp": {"frame": "base", "sampling": "uniform"}, "augment": {"yaw": False}},
+    "dp3": {"sgp": {"frame": "base", "sampling": "uniform"}, "augment": {"yaw": False}, "model": METRES},
     "no-cat": {"sgp": {"frame": "gripper", "sampling": "uniform"}, "augment": {"yaw": True}},
-    "base-frame": {"sgp": {"frame": "base", "sampling": "category"}, "augment": {"yaw": True}},
+    "base-frame": {"sgp": {"frame": "base", "sampling": "category"}, "augment": {"yaw": True}, "model": METRES},
     "no-aug": {"sgp": {"frame": "gripper", "sampling": "category"}, "augment": {"yaw": False}},
     "sgd-flow": {
         "sgp": {"frame": "gripper", "sampling": "category"},

@@ -147,18 +147,26 @@ def test_a_config_written_before_point_scale_existed_loads_unscaled():
     from sgdapp.policy.presets import make_config
 
     cfg = make_config()
-    cfg.model.point_scale = 10.0
+    cfg.model.point_scale, cfg.model.point_radius = 3.0, 0.2
     data = cfg.to_dict()
-    assert PolicyConfig.from_dict(data).model.point_scale == 10.0
-    del data["model"]["point_scale"]
-    assert PolicyConfig.from_dict(data).model.point_scale == 1.0
+    again = PolicyConfig.from_dict(data).model
+    assert (again.point_scale, again.point_radius) == (3.0, 0.2)  # written values win over defaults
+    del data["model"]["point_scale"], data["model"]["point_radius"]
+    old = PolicyConfig.from_dict(data).model
+    assert (old.point_scale, old.point_radius) == (1.0, 0.0)  # metres, as such a checkpoint was trained
 
 
-def test_point_radius_defaults_to_one_gain_and_rejects_negative():
+def test_point_radius_defaults_to_a_decimetre_and_rejects_negative():
     from sgdapp.policy.config import ConfigError, PolicyConfig
+    from sgdapp.policy.presets import make_config
 
     cfg = PolicyConfig()
-    assert cfg.model.point_radius == 0.0  # older checkpoints, without the field, load as they trained
+    assert (cfg.model.point_scale, cfg.model.point_radius) == (10.0, 0.1)  # rule 4's default
+    assert make_config("sgd").model.point_radius == 0.1
+    assert make_config("dp3").model.point_scale == 1.0 and make_config("dp3").model.point_radius == 0.0
+    data = cfg.to_dict()
+    del data["model"]["point_radius"]  # written when point_scale existed but the fall-off did not
+    assert PolicyConfig.from_dict(data).model.point_radius == 0.0
     cfg.model.point_radius = -0.1
     with pytest.raises(ConfigError, match="point_radius"):
         cfg.validate()

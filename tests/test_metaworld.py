@@ -481,9 +481,15 @@ def test_the_benchmarks_dp3_crop_trains_dp3_with_metaworlds_box(bench):
     preset, flags = bench.train_preset_and_flags("dp3-crop-px1", "push", bench.VARIANTS)
     assert preset == "dp3" and flags == (bench.train_preset_and_flags("dp3-crop", "push", bench.VARIANTS)[1][0],
                                          "--pixel-stride=1")
-    # sgd-fixed-bg: sgd with the fixed bodies' labels as background, only where a task has one
+    # sgd-fixed-bg: sgd in metres with the fixed bodies' labels as background, only where a task has one
     assert bench.train_preset_and_flags("sgd-fixed-bg", "pick-place-wall", bench.VARIANTS) == (
-        "sgd", ("--background-labels=2",))
+        "sgd", ("--background-labels=2", "--set=model.point_scale=1", "--set=model.point_radius=0"))
+    # the recipes before rule 4, spelt out so their cells reproduce under the new default
+    assert bench.train_preset_and_flags("sgd-metres", "push", bench.VARIANTS) == (
+        "sgd", ("--set=model.point_scale=1", "--set=model.point_radius=0"))
+    assert bench.train_preset_and_flags("sgd-ps10", "push", bench.VARIANTS) == (
+        "sgd", ("--set=model.point_scale=10", "--set=model.point_radius=0"))
+    assert bench.train_preset_and_flags("sgd", "push", bench.VARIANTS) == ("sgd", ())
     main_keys = {c.key for c in bench.plan(["main"], ["pick-place-wall", "push"], [0], [4.0])}
     assert "main/pick-place-wall_sgd-fixed-bg_s0_k=1" in main_keys
     assert {"main/push_expert_s0_k=1", "main/pick-place-wall_expert_s0_k=1"} <= main_keys  # no other study has one

@@ -270,9 +270,10 @@ def test_presets_differ_exactly_where_they_should():
             out |= {f"{sec}.{k}": v for k, v in d[sec].items() if v != base[sec][k]}
         return out
 
-    assert diff("dp3") == {"sgp.frame": "base", "sgp.sampling": "uniform", "augment.yaw": False}
+    metres = {"model.point_scale": 1.0, "model.point_radius": 0.0}  # the base frame has no gripper origin
+    assert diff("dp3") == {"sgp.frame": "base", "sgp.sampling": "uniform", "augment.yaw": False} | metres
     assert diff("no-cat") == {"sgp.sampling": "uniform"}
-    assert diff("base-frame") == {"sgp.frame": "base"}
+    assert diff("base-frame") == {"sgp.frame": "base"} | metres
     assert diff("no-aug") == {"augment.yaw": False}
     assert diff("sgd-flow") == {"diffusion.head": "flow", "diffusion.inference_steps": 1}
     assert set(METHOD_PRESETS) == {"sgd", "dp3", "no-cat", "base-frame", "no-aug", "sgd-flow"}
