@@ -36,6 +36,7 @@ from pathlib import Path
 
 from paper_tables import (  # a sibling: `python benchmarks/metaworld_tables.py` puts benchmarks/ on the path
     CAMERA_OFFSETS,
+    METRES,
     Budget,
     Cell,
     Variant,
@@ -65,8 +66,6 @@ workspace, as our `dp3-crop` does."""
 PAPER_REGION = {"pick-place": {"sgd": {"1x": 96, "6x": 44}, "dp3": {"1x": 56, "6x": 0}}}
 """The paper's object-region endpoints (success %, demos from the original region); the
 figures between them are not in the paper's text."""
-METRES = ("--set=model.point_scale=1", "--set=model.point_radius=0")
-"""The recipe before rule 4 (2026-12-25): points enter the encoder in metres, with no fall-off."""
 VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True, crop_of=workspace_crop),
     "dp3-crop-px1": Variant(

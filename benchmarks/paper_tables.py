@@ -115,8 +115,12 @@ class Variant:
         return (f"--crop={','.join(f'{v:g}' for v in box)}", *self.flags, *by_task)
 
 
+METRES = ("--set=model.point_scale=1", "--set=model.point_radius=0")
+"""`sgd`'s recipe before rule 4 (2026-12-25): the points enter the encoder in metres, no fall-off."""
+
 VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True),
+    "sgd-metres": Variant("sgd", "SGD, points in metres into the encoder", flags=METRES),
 }
 """Names that cells, checkpoints and tables use like presets, each mapped to a preset and flags."""
 ABLATIONS = ("no-cat", "base-frame", "no-aug")
@@ -124,6 +128,10 @@ ABLATION_SCALES = (1, 4)
 """The paper's single ablations, at k = 1 and k = 4 (inside and outside the demonstrated region)."""
 BASELINES = ("sgd", "dp3", "dp3-crop")
 """What main and region compare."""
+STUDIES = ("sgd-metres",)
+"""Variants of our own method, scored in main and region beside `sgd`: `sgd-metres` is the recipe
+before the default changed, trained from the same demos, so the change is measured on one set of
+demos and scenes (`--presets sgd,sgd-metres`)."""
 
 
 def train_preset_and_flags(
@@ -193,7 +201,7 @@ def plan(
         for task in tasks:
             for seed in seeds:
                 if exp == "main":
-                    cells += [Cell(exp, task, p, seed, "k=1") for p in BASELINES]
+                    cells += [Cell(exp, task, p, seed, "k=1") for p in (*BASELINES, *STUDIES)]
                 elif exp == "ablations":  # k = 4 too: outside the demonstrated region is where the parts matter
                     cells += [
                         Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
@@ -203,7 +211,7 @@ def plan(
                 elif exp == "region" and task in REGION_TASKS:
                     cells += [
                         Cell(exp, task, p, seed, f"k={k:g}", region_scale=float(k))
-                        for p in BASELINES
+                        for p in (*BASELINES, *STUDIES)
                         for k in region_scales
                     ]
                 elif exp == "camera":

@@ -44,6 +44,11 @@ def test_main_region_and_camera_plan_dp3_crop_beside_dp3(pt):
         assert f"region/pick-place_{preset}_s0_k=4" in keys
         assert f"camera/pick-place_{preset}_s0_camera-tx+8cm" in keys
     assert "region/shelf-place_sgd_s0_k=4" in keys  # every task is scored outside the demonstrated region
+    # the recipe before the default changed, scored beside it on the same demos and scenes
+    assert {"main/pick-place_sgd-metres_s0_k=1", "region/pick-place_sgd-metres_s0_k=4"} <= keys
+    assert not any("sgd-metres" in k for k in keys if k.startswith("camera/"))
+    assert pt.train_preset_and_flags("sgd-metres", "push") == (
+        "sgd", ("--set=model.point_scale=1", "--set=model.point_radius=0"))
     only = [c for c in cells if c.preset in ["dp3-crop"] and c.experiment != "camera"]  # --presets dp3-crop
     assert sorted(c.key for c in only) == [
         "main/pick-place_dp3-crop_s0_k=1",
