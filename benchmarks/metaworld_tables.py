@@ -48,6 +48,7 @@ from paper_tables import (  # a sibling: `python benchmarks/metaworld_tables.py`
     train_preset_and_flags,
     write_json_atomic,
 )
+from paper_tables import VARIANTS as STAND_IN_VARIANTS
 from sgdapp.sim.metaworld.env import TASKS, workspace_crop  # the adapter module; it imports MetaWorld only when used
 
 ROOT = Path(__file__).resolve().parent
@@ -81,7 +82,7 @@ VARIANTS = {
         flags_of=lambda task: ((f"--background-labels={','.join(map(str, TASKS[task].fixed_labels))}", *METRES)
                                if TASKS[task].fixed else ()),
     ),
-    "sgd-metres": Variant("sgd", "SGD, points in metres into the encoder", flags=METRES),
+    "sgd-metres": STAND_IN_VARIANTS["sgd-metres"],  # no box: the same variant on both benchmarks
     "sgd-ps10": Variant("sgd", "SGD, points x10 into the encoder, one gain",
                         flags=("--set=model.point_scale=10", "--set=model.point_radius=0")),
 }

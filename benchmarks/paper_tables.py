@@ -50,6 +50,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from sgdapp.policy import presets
+
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
 CELLS = RESULTS / "cells"
@@ -115,8 +117,9 @@ class Variant:
         return (f"--crop={','.join(f'{v:g}' for v in box)}", *self.flags, *by_task)
 
 
-METRES = ("--set=model.point_scale=1", "--set=model.point_radius=0")
-"""`sgd`'s recipe before rule 4 (2026-12-25): the points enter the encoder in metres, no fall-off."""
+METRES = tuple(f"--set=model.{field}={value:g}" for field, value in presets.METRES.items())
+"""`sgd`'s recipe before rule 4 (2026-12-25): the points enter the encoder in metres, no fall-off
+(the same fields the base-frame presets keep)."""
 
 VARIANTS = {
     "dp3-crop": Variant("dp3", "DP3 with a workspace crop", crop_by_task=True),
