@@ -17,7 +17,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from sgdapp.app.failures import EpisodeTrace, TaskState, classify_failure, count_failures
+from sgdapp.app.failures import (
+    EpisodeTrace,
+    GoalState,
+    TaskState,
+    classify_failure,
+    count_failures,
+    episode_geometry,
+    success_by_distance,
+)
 from sgdapp.app.rollout import ChunkPolicy, EpisodeSettings, Labeler, OracleLabeler, StepRecord, run_episode
 from sgdapp.app.seeds import eval_seeds
 from sgdapp.drivers.interfaces import Env
@@ -70,6 +78,10 @@ class EpisodeReport:
     policy_ms_median: float | None
     failure: str | None = None
     """Why it failed (app.failures), where the env knows the task's state; None on success."""
+    geometry: dict[str, Any] | None = None
+    """Where the object started and ended and the hand ended, and with a known goal how far the
+    object started, ended and came from it (`app.failures.episode_geometry`); None where the env
+    does not know the object."""
 
 
 @dataclass
@@ -100,6 +112,9 @@ class EvalReport:
     policy_use: dict[str, int | str] = field(default_factory=dict)
     """The checkpoint's use as scored (`n_action_steps`, `action_ensemble`, `inference_steps`), after any `--set`:
     two reports of one checkpoint can differ in it."""
+    by_distance: list[dict[str, Any]] = field(default_factory=list)
+    """Successes per 0.1 m band of the object's start-to-goal distance, where the env knows the
+    goal: whether failures gather on the long pushes of a wide start region."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -151,10 +166,14 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
                           after_step=executed)
         ms = sorted(res.policy_ms)
         failure = None
-        if not res.success and state is not None:
-            failure = classify_failure(trace, state.grasping, res.error)
+        geometry = None
+        if state is not None:
+            if not res.success:
+                failure = classify_failure(trace, state.grasping, res.error)
+            geometry = episode_geometry(trace, env.goal_pos() if isinstance(env, GoalState) else None)
         rep = EpisodeReport(seed=seed, success=res.success, steps=res.steps, steps_to_success=res.steps_to_success,
-                            error=res.error, policy_ms_median=ms[len(ms) // 2] if ms else None, failure=failure)
+                            error=res.error, policy_ms_median=ms[len(ms) // 2] if ms else None, failure=failure,
+                            geometry=geometry)
         reports.append(rep)
         if episode_finished is not None:
             episode_finished(seed, env, rep)
@@ -173,6 +192,7 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
                       gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint,
                       failures=count_failures([r.failure for r in reports]),
                       errors=sum(r.error is not None for r in reports),
+                      by_distance=success_by_distance([asdict(r) for r in reports]),
                       policy_use=dict(getattr(policy, "use", None) or {}))
 
 

@@ -44,6 +44,13 @@ class TaskState(Protocol):
     def object_pos(self) -> np.ndarray: ...
 
 
+@runtime_checkable
+class GoalState(Protocol):
+    """An environment that also knows where the object should end up (the stand-in's tasks)."""
+
+    def goal_pos(self) -> np.ndarray: ...
+
+
 @dataclass(frozen=True)
 class FailureThresholds:
     closed: float = 0.5  # a gripper command at or above this is "close"
@@ -123,6 +130,45 @@ def _still_moving(tcp: np.ndarray, th: FailureThresholds) -> bool:
     if len(tail) < 2:
         return False
     return float(np.linalg.norm(np.diff(tail, axis=0), axis=1).mean()) > th.moving
+
+
+def episode_geometry(trace: EpisodeTrace, goal: np.ndarray | None = None) -> dict[str, float | list[float]] | None:
+    """Where the object started and ended, and where the hand ended (metres, world frame); with
+    the goal also how far from it (xy) the object started, ended and came closest.
+
+    A failure class says what went wrong; these say where: a policy that fails only on the long
+    pushes of a wide start region needs different work from one that misses close to home.
+    """
+    if len(trace) == 0:
+        return None
+    obj = np.stack(trace.object_pos)
+    out: dict[str, float | list[float]] = {
+        "object_start": _rounded(obj[0]), "object_end": _rounded(obj[-1]), "tcp_end": _rounded(trace.tcp[-1])}
+    if goal is not None:
+        g = np.asarray(goal, dtype=np.float64).reshape(-1)[:2]
+        to_goal = np.linalg.norm(obj[:, :2] - g, axis=1)
+        out |= {"goal": _rounded(g), "start_to_goal": round(float(to_goal[0]), 4),
+                "end_to_goal": round(float(to_goal[-1]), 4), "closest_to_goal": round(float(to_goal.min()), 4)}
+    return out
+
+
+def _rounded(v: np.ndarray) -> list[float]:
+    return [round(float(x), 4) for x in np.asarray(v).reshape(-1)]
+
+
+def success_by_distance(episodes: Sequence[dict], width: float = 0.1) -> list[dict[str, float | int]]:
+    """Successes per band of start-to-goal distance (`width` metres wide), from per-episode
+    reports that carry `geometry`; empty when none does. Bands without episodes are left out."""
+    bands: dict[int, list[int]] = {}
+    for e in episodes:
+        d = (e.get("geometry") or {}).get("start_to_goal")
+        if d is None:
+            continue
+        b = bands.setdefault(int(d // width), [0, 0])
+        b[0] += bool(e.get("success"))
+        b[1] += 1
+    return [{"from": round(i * width, 3), "to": round((i + 1) * width, 3), "successes": k, "episodes": n}
+            for i, (k, n) in sorted(bands.items())]
 
 
 def count_failures(classes: Sequence[str | None]) -> dict[str, int]:

@@ -170,6 +170,10 @@ class SimEnv:
     def object_pos(self) -> np.ndarray:
         return self.task.object_pos(self.model, self.data)
 
+    def goal_pos(self) -> np.ndarray:
+        """Where the task wants its object (world frame; the target, the hole's or the shelf's centre)."""
+        return self.task.goal.copy()
+
     @property
     def grasping(self) -> bool:
         """Whether the task's object must be carried (for the failure classes of an episode)."""

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
-from sgdapp.app.failures import EpisodeTrace, classify_failure, count_failures
+from sgdapp.app.failures import EpisodeTrace, classify_failure, count_failures, episode_geometry, success_by_distance
 
 TABLE = 0.02  # the object's centre height at rest
 
@@ -129,3 +130,41 @@ def test_eval_reports_why_episodes_failed(task, gripper, want):
     assert report.successes == 0
     assert [e["failure"] for e in report.per_episode] == [want, want]
     assert report.failures == {want: 2}
+    # Where: the object never moved, so it ended where it started, as far from the goal as it began;
+    # and the distance is the one between the scene's own object and goal (rebuilt from its seed).
+    for e in report.per_episode:
+        g = e["geometry"]
+        assert g["object_end"] == pytest.approx(g["object_start"], abs=2e-3)
+        assert g["end_to_goal"] == pytest.approx(g["start_to_goal"], abs=2e-3)
+        env = standin_env(settings)
+        try:
+            env.reset(e["seed"])
+            want_d = float(np.linalg.norm(env.object_pos()[:2] - env.goal_pos()[:2]))
+        finally:
+            env.close()
+        assert g["start_to_goal"] == pytest.approx(want_d, abs=1e-3)
+        assert want_d >= env.task.min_separation - 1e-6
+    assert sum(b["episodes"] for b in report.by_distance) == 2 and all(b["successes"] == 0 for b in report.by_distance)
+
+
+def test_episode_geometry_of_a_push_that_stopped_short():
+    """A puck pushed 0.2 m along x towards a goal 0.5 m away, then left: it started 0.5 m from the
+    goal, came closest (and ended) 0.3 m from it; the hand ended 0.06 m behind it."""
+    t = EpisodeTrace()
+    for i in range(21):
+        t.add([0.34 + 0.01 * i, 0.0, 0.03], 1.0, [0.40 + 0.01 * i, 0.0, 0.02])
+    g = episode_geometry(t, np.array([0.9, 0.0, 0.0]))
+    assert g["object_start"] == pytest.approx([0.40, 0.0, 0.02]) and g["object_end"] == pytest.approx([0.60, 0.0, 0.02])
+    assert g["tcp_end"] == pytest.approx([0.54, 0.0, 0.03])
+    assert (g["start_to_goal"], g["closest_to_goal"], g["end_to_goal"]) == pytest.approx((0.5, 0.3, 0.3))
+    assert "goal" not in episode_geometry(t) and episode_geometry(EpisodeTrace()) is None
+
+
+def test_success_by_distance_bands():
+    eps = [{"success": True, "geometry": {"start_to_goal": 0.05}},
+           {"success": False, "geometry": {"start_to_goal": 0.35}},
+           {"success": True, "geometry": {"start_to_goal": 0.31}},
+           {"success": False, "geometry": None}, {"success": True}]
+    assert success_by_distance(eps) == [{"from": 0.0, "to": 0.1, "successes": 1, "episodes": 1},
+                                        {"from": 0.3, "to": 0.4, "successes": 1, "episodes": 2}]
+    assert success_by_distance([{"success": True}]) == []

@@ -105,6 +105,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
               f"{report.wall_s:.0f} s")
         if report.failures:
             print("failures: " + ", ".join(f"{name} {n}" for name, n in report.failures.items()))
+        if report.by_distance:
+            print("by start-to-goal distance: " + ", ".join(
+                f"{b['from']:.1f}-{b['to']:.1f} m {b['successes']}/{b['episodes']}" for b in report.by_distance))
         if args.record is not None:
             print(f"episodes logged in {args.record}")
     return errors_exit(report)
