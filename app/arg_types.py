@@ -103,4 +103,6 @@ def add_inference_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="change how the trained network is used: n_action_steps=N (actions executed per "
                         "chunk before the policy is asked again), action_ensemble=off|gripper|all (with "
-                        "n_action_steps=1) or diffusion.inference_steps=N (DDIM steps)")
+                        "n_action_steps=1), diffusion.inference_steps=N (DDIM steps) or sgp.remember_occluded=true "
+                        "(keep an object the arm hides where it was last seen; sgp.hidden_below, "
+                        "sgp.carry_radius tune it)")

@@ -110,8 +110,13 @@ class PolicyAdapter:
     def use(self) -> dict[str, int | str]:
         """How the network is being used (what `--set` may change after training), for reports."""
         cfg = self.policy.cfg
-        return {"n_action_steps": int(cfg.n_action_steps), "action_ensemble": str(cfg.action_ensemble),
-                "inference_steps": int(cfg.diffusion.inference_steps)}
+        use: dict[str, int | str] = {"n_action_steps": int(cfg.n_action_steps),
+                                     "action_ensemble": str(cfg.action_ensemble),
+                                     "inference_steps": int(cfg.diffusion.inference_steps)}
+        if cfg.sgp.remember_occluded:  # reports from before the memory existed keep their keys
+            use |= {"remember_occluded": 1, "hidden_below": int(cfg.sgp.hidden_below),
+                    "carry_radius": str(cfg.sgp.carry_radius)}
+        return use
 
     def last_view(self) -> PolicyView | None:
         """The newest cloud and the full horizon of the last `act`, as the policy kept them

@@ -57,6 +57,13 @@ class SGPConfig:
     min_depth: float = 0.05
     max_depth: float = 3.0
     """Depth readings outside this range (including 0 = no reading) are dropped."""
+    remember_occluded: bool = False
+    """Object permanence (`policy.occlusion`): an object category with fewer than `hidden_below`
+    points in a frame is replaced by its points from the last frame it was visible in, moved
+    with the TCP if it was then within `carry_radius` of it. Stateful over an episode, in training
+    (each demo in order) and in `Policy.act` alike."""
+    hidden_below: int = 10
+    carry_radius: float = 0.1
 
     @property
     def n_categories(self) -> int:
@@ -73,6 +80,8 @@ class SGPConfig:
         _check(all(a < b for a, b in zip(self.crop_min, self.crop_max, strict=True)), "crop_min < crop_max")
         _check(0 <= self.min_depth < self.max_depth, "0 <= min_depth < max_depth")
         _check(self.pixel_stride >= 1, "pixel_stride must be >= 1")
+        _check(self.hidden_below >= 1, "hidden_below must be at least 1")
+        _check(self.carry_radius >= 0, "carry_radius must be >= 0")
         _check(all(1 <= b < self.robot_label for b in self.background_labels),
                f"background_labels must be object labels (1..{self.robot_label - 1})")
 

@@ -22,7 +22,7 @@ from sgdapp.policy.augment import apply_transform, yaw_rotations
 from sgdapp.policy.config import AugmentConfig, PolicyConfig, SGPConfig
 from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
 from sgdapp.policy.normalizer import MinMax, Normalizer
-from sgdapp.policy.sgp import observation_cloud
+from sgdapp.policy.sgp import observation_cloud, occlusion_memory
 
 CACHE_VERSION = 2  # 2: Frames.origin
 
@@ -101,11 +101,12 @@ def build_frames(
         K = np.asarray(ep["K"])
         for _ in range(cfg.augment.cloud_draws):  # each draw of the episode is an episode of its own
             acts.append(actions)
+            memory = occlusion_memory(cfg.sgp)  # frames in time order, as a rollout sees them
             for t in range(T):
                 try:
                     c = observation_cloud(
                         ep["depth"][t], None if labels is None else labels[t], K, ep["T_base_camera"][t],
-                        ep["h"][t], cfg.sgp, rng,
+                        ep["h"][t], cfg.sgp, rng, memory,
                     )
                 except EmptyCloudError as exc:
                     raise EmptyCloudError(f"episode {e}, frame {t}: {exc}") from exc
@@ -206,7 +207,11 @@ def fit_normalizer(frames: Frames, samples: Samples, aug: AugmentConfig, n_angle
 
 def cache_key(sgp: SGPConfig, use_delta_yaw: bool, seed: int, episode_ids: Sequence[str], draws: int = 1) -> str:
     """A short hash of everything a cached Frames depends on."""
-    what = {"v": CACHE_VERSION, "sgp": asdict(sgp), "yaw": use_delta_yaw, "seed": seed, "episodes": list(episode_ids)}
+    sgp_fields = asdict(sgp)
+    if not sgp.remember_occluded:  # keeps the keys of caches written before the memory existed
+        for name in ("remember_occluded", "hidden_below", "carry_radius"):
+            sgp_fields.pop(name)
+    what = {"v": CACHE_VERSION, "sgp": sgp_fields, "yaw": use_delta_yaw, "seed": seed, "episodes": list(episode_ids)}
     if draws != 1:  # one draw keeps the keys of caches written before draws existed
         what["draws"] = draws
     blob = json.dumps(what, sort_keys=True)

@@ -20,7 +20,7 @@ from sgdapp.policy.errors import PolicyError, PolicyInputError
 from sgdapp.policy.network.diffusion import PointCloudDiffusionNet, Sampler
 from sgdapp.policy.normalizer import Normalizer
 from sgdapp.policy.onnx_sampler import onnx_sampler
-from sgdapp.policy.sgp import Cloud, observation_cloud
+from sgdapp.policy.sgp import Cloud, observation_cloud, occlusion_memory
 from sgdapp.policy.train import resolve_device
 
 Observation = Mapping[str, np.ndarray]
@@ -29,8 +29,11 @@ Treated as immutable: an observation passed again (the same object, as the older
 history is) reuses the cloud built for it at the previous call."""
 
 
-INFERENCE_FIELDS = ("n_action_steps", "action_ensemble", "diffusion.inference_steps")
-"""Config fields that only change how a trained network is used, not what it learned."""
+INFERENCE_FIELDS = ("n_action_steps", "action_ensemble", "diffusion.inference_steps", "sgp.remember_occluded",
+                    "sgp.hidden_below", "sgp.carry_radius")
+"""Config fields that only change how a trained network is used, not what it learned. The
+occlusion memory's change what the policy sees, but only in frames where an object is hidden:
+for demos in which none ever was, the trained network is the same with it on or off."""
 
 
 class Policy:
@@ -69,7 +72,7 @@ class Policy:
             bad = [o for o in overrides if o.partition("=")[0] not in INFERENCE_FIELDS]
             if bad:
                 raise ConfigError(f"only {', '.join(INFERENCE_FIELDS)} can change after training, not {bad}")
-            apply_overrides(cfg, list(overrides), sections=("diffusion",))
+            apply_overrides(cfg, list(overrides), sections=("diffusion", "sgp"))
             cfg.validate()
         dev = resolve_device(device)
         if dev.type == "cpu" and threads:
@@ -87,6 +90,8 @@ class Policy:
         self.rng = np.random.default_rng(self.seed)
         self.gen = torch.Generator().manual_seed(self.seed)
         self._clouds: dict[int, tuple[Observation, Cloud]] = {}
+        self.memory = occlusion_memory(self.cfg.sgp)
+        """The episode's object permanence (None unless `sgp.remember_occluded`)."""
         self.last_clouds: list[Cloud] = []
         """The clouds of the last `clouds` call (oldest first): what the policy saw, for logs
         and viewers, without building them again."""
@@ -113,7 +118,7 @@ class Policy:
                 if missing:
                     raise PolicyInputError(f"observation lacks {missing}")
                 hit = (obs, observation_cloud(obs["depth"], obs.get("labels"), obs["K"], obs["T_base_camera"],
-                                              obs["h"], self.cfg.sgp, self.rng))
+                                              obs["h"], self.cfg.sgp, self.rng, self.memory))
             built[id(obs)] = hit
             out.append(hit[1])
         self._clouds = built  # holds the observations, so their ids stay theirs

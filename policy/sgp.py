@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from sgdapp.policy.config import SGPConfig
 from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
+from sgdapp.policy.occlusion import OcclusionMemory
 from sgdapp.policy.pointcloud import backproject, fps_indices, random_indices, stride_mask
 
 
@@ -104,6 +105,13 @@ def sample_indices(points: np.ndarray, cats: np.ndarray, cfg: SGPConfig, rng: np
     return np.concatenate(out)
 
 
+def occlusion_memory(cfg: SGPConfig) -> OcclusionMemory | None:
+    """A fresh per-episode memory when `cfg.remember_occluded`, else None."""
+    if not cfg.remember_occluded:
+        return None
+    return OcclusionMemory(cfg.n_objects, cfg.hidden_below, cfg.carry_radius)
+
+
 def check_finite(name: str, a: np.ndarray) -> None:
     if not np.all(np.isfinite(a)):
         raise PolicyInputError(f"{name} contains NaN or inf (use depth 0 for 'no reading')")
@@ -117,9 +125,12 @@ def observation_cloud(
     h: np.ndarray,
     cfg: SGPConfig,
     rng: np.random.Generator,
+    memory: OcclusionMemory | None = None,
 ) -> Cloud:
     """The SGP cloud of one observation, in the configured reference frame.
 
+    `memory` (with `cfg.remember_occluded`; see `occlusion_memory`) is the episode's object
+    permanence: give one per episode and the observations in time order.
     Raises EmptyCloudError when no valid point survives the depth range and the crop, and
     ValueError for malformed or non-finite inputs.
     """
@@ -144,6 +155,8 @@ def observation_cloud(
         mask = keep_px if mask is None else mask & keep_px
     cats_2d = None if cats_img is None else cats_img.reshape(depth.shape)
     pts, cats = backproject(depth, K, T_base_camera, cats_2d, cfg.min_depth, cfg.max_depth, mask)
+    if memory is not None and cats_img is not None:
+        pts, cats = memory.fill(pts, cats, h[:3])
     rotation, origin = reference_frame(h, cfg.frame)
     pts = to_reference(pts, rotation, origin)
     lo = np.asarray(cfg.crop_min, np.float32)

@@ -432,6 +432,10 @@ def test_set_changes_how_eval_and_deploy_use_a_checkpoint(dataset, tmp_path, cap
     assert main(["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", "2",
                  "--set", "n_action_steps=1", "--set", "action_ensemble=gripper", "--out", str(report)]) == 0
     assert json.loads(report.read_text())["policy_use"]["action_ensemble"] == "gripper"
+    assert main(["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1", "--max-steps", "2",
+                 "--set", "sgp.remember_occluded=true", "--set", "sgp.hidden_below=5", "--out", str(report)]) == 0
+    use = json.loads(report.read_text())["policy_use"]
+    assert (use["remember_occluded"], use["hidden_below"]) == (1, 5)
     for n in (1, 3):
         log = tmp_path / f"deploy{n}"
         assert main(["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle", "--max-steps", str(steps),
@@ -441,9 +445,10 @@ def test_set_changes_how_eval_and_deploy_use_a_checkpoint(dataset, tmp_path, cap
     capsys.readouterr()
     for argv in (["eval", "--ckpt", str(ckpt), "--task", "push", "--episodes", "1"],
                  ["deploy", "--ckpt", str(ckpt), "--headless", "--mask", "oracle"]):
-        assert main([*argv, "--set", "horizon=8"]) == 2
-        err = capsys.readouterr().err
-        assert "can change after training" in err and "Traceback" not in err
+        for what in ("horizon=8", "sgp.n_points=32"):  # the memory's sgp fields only, not the cloud's
+            assert main([*argv, "--set", what]) == 2
+            err = capsys.readouterr().err
+            assert "can change after training" in err and "Traceback" not in err
 
 
 def test_every_entry_point_trains_the_same_default_length():
