@@ -74,7 +74,10 @@ def test_ur_rtde_control_interface_drives_the_mock() -> None:
         m.close()
     assert out["running"]
     q1 = np.array(out["after_movej"])
-    assert q1[0] == pytest.approx(0.2, abs=1e-6)
+    # The receive stream may be a cycle or two (2 ms each) behind the move's end when the machine is loaded
+    # (0.19998 seen at a load of 5 on two cores, 4 ms of the final braking): 1e-4 rad still tells
+    # a finished move from any other outcome.
+    assert q1[0] == pytest.approx(0.2, abs=1e-4)
     assert out["movej_s"] > 0.5  # blocked for the move: a triangle profile of 0.63 s at 2 rad/s^2
     p0, p1 = np.array(out["pose_before_movel"]), np.array(out["after_movel"])
     np.testing.assert_allclose(p1[:3] - p0[:3], [0.0, 0.0, -0.05], atol=1e-4)
