@@ -387,10 +387,12 @@ def test_the_stop_key_stops_the_arm_at_once_while_the_loop_is_busy(mock: MockURC
         t.start()
         assert busy.wait(10.0), errors
         speeds = []
-        for _ in range(5):  # a few samples: one stale cycle reads qd = 0 on this arm
+        for _ in range(50):  # up to 50 ms: stale cycles read qd = 0 on this arm, more of them under load
             speeds.append(np.abs(mock.robot_state().qd).max())
+            if speeds[-1] > 0.01:
+                break
             time.sleep(0.001)
-        assert max(speeds) > 0.01  # still moving when the stop key is pressed
+        assert max(speeds) > 0.01  # still moving when the stop key is pressed (0.3 s of travel were left)
         env.halt()
         t_halt = time.monotonic()
         rest_since = None  # at rest for 50 ms running (one stale cycle reads qd = 0 on this arm)
