@@ -180,19 +180,20 @@ def evaluate(env: E, policy: ChunkPolicy, settings: EvalSettings, checkpoint: st
         if on_episode is not None:
             on_episode(rep)
     k = sum(r.success for r in reports)
+    per_episode = [asdict(r) for r in reports]
     lo, hi = wilson_interval(k, len(reports))
     done = [r.steps_to_success for r in reports if r.steps_to_success is not None]
     return EvalReport(task=settings.task, episodes=len(reports), successes=k, success_rate=k / len(reports),
                       ci95_low=lo, ci95_high=hi, region_scale=settings.region_scale,
                       camera_offset=list(settings.camera_offset), calibrated=settings.calibrated,
-                      masks=settings.masks, seeds=seeds, per_episode=[asdict(r) for r in reports],
+                      masks=settings.masks, seeds=seeds, per_episode=per_episode,
                       mean_steps_to_success=sum(done) / len(done) if done else None,
                       wall_s=time.perf_counter() - t0,
                       max_steps=settings.loop.max_steps if settings.loop.max_steps is not None else env.max_steps,
                       gripper_threshold=settings.loop.gripper_threshold, checkpoint=checkpoint,
                       failures=count_failures([r.failure for r in reports]),
                       errors=sum(r.error is not None for r in reports),
-                      by_distance=success_by_distance([asdict(r) for r in reports]),
+                      by_distance=success_by_distance(per_episode),
                       policy_use=dict(getattr(policy, "use", None) or {}))
 
 

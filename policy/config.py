@@ -86,6 +86,11 @@ class SGPConfig:
                f"background_labels must be object labels (1..{self.robot_label - 1})")
 
 
+MEMORY_FIELDS = ("remember_occluded", "hidden_below", "carry_radius")
+"""`SGPConfig`'s occlusion-memory fields: settable after training, and left out of the cloud
+cache key while the memory is off."""
+
+
 @dataclass
 class ModelConfig:
     """Sizes of the SGD network: point encoder, h MLP and the FiLM temporal U-Net."""

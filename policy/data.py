@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from sgdapp.policy.augment import apply_transform, yaw_rotations
-from sgdapp.policy.config import AugmentConfig, PolicyConfig, SGPConfig
+from sgdapp.policy.config import MEMORY_FIELDS, AugmentConfig, PolicyConfig, SGPConfig
 from sgdapp.policy.errors import EmptyCloudError, PolicyInputError
 from sgdapp.policy.normalizer import MinMax, Normalizer
 from sgdapp.policy.sgp import observation_cloud, occlusion_memory
@@ -209,7 +209,7 @@ def cache_key(sgp: SGPConfig, use_delta_yaw: bool, seed: int, episode_ids: Seque
     """A short hash of everything a cached Frames depends on."""
     sgp_fields = asdict(sgp)
     if not sgp.remember_occluded:  # keeps the keys of caches written before the memory existed
-        for name in ("remember_occluded", "hidden_below", "carry_radius"):
+        for name in MEMORY_FIELDS:
             sgp_fields.pop(name)
     what = {"v": CACHE_VERSION, "sgp": sgp_fields, "yaw": use_delta_yaw, "seed": seed, "episodes": list(episode_ids)}
     if draws != 1:  # one draw keeps the keys of caches written before draws existed

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from sgdapp.policy import checkpoint as ckpt
-from sgdapp.policy.config import ConfigError, PolicyConfig, apply_overrides
+from sgdapp.policy.config import MEMORY_FIELDS, ConfigError, PolicyConfig, apply_overrides
 from sgdapp.policy.data import in_current_frame
 from sgdapp.policy.errors import PolicyError, PolicyInputError
 from sgdapp.policy.network.diffusion import PointCloudDiffusionNet, Sampler
@@ -29,8 +29,8 @@ Treated as immutable: an observation passed again (the same object, as the older
 history is) reuses the cloud built for it at the previous call."""
 
 
-INFERENCE_FIELDS = ("n_action_steps", "action_ensemble", "diffusion.inference_steps", "sgp.remember_occluded",
-                    "sgp.hidden_below", "sgp.carry_radius")
+INFERENCE_FIELDS = ("n_action_steps", "action_ensemble", "diffusion.inference_steps",
+                    *(f"sgp.{name}" for name in MEMORY_FIELDS))
 """Config fields that only change how a trained network is used, not what it learned. The
 occlusion memory's change what the policy sees, but only in frames where an object is hidden:
 for demos in which none ever was, the trained network is the same with it on or off."""
