@@ -79,25 +79,31 @@ def test_a_gripper_fault_stops_the_arm_at_once_is_raised_and_a_reset_clears_it(t
         except BaseException as exc:
             errors.append(exc)
 
-    def qd() -> float:
-        return float(np.abs(observer.wait_for_update().actual_qd).max())
+    def qd_and_state() -> tuple[float, int]:
+        st = observer.wait_for_update()
+        return float(np.abs(st.actual_qd).max()), int(st.extra[f"output_int_register_{REGS.state}"])  # type: ignore[call-overload]
 
     try:
         t = threading.Thread(target=loop)
         t.start()
         assert busy.wait(20.0), errors
-        assert max(qd() for _ in range(5)) > 0.01  # moving when the gripper faults
+        # Moving when the gripper faults. A cycle the servo process misses reads qd = 0 on this arm,
+        # and under load it misses several in a row, so look for up to 0.2 s (0.3 s of travel are left).
+        t_look = time.monotonic()
+        while qd_and_state()[0] <= 0.01:
+            assert time.monotonic() - t_look < 0.2, "the arm was not moving when the gripper faulted"
         assert inject(fault_port, "gripper_fault 0x0E") == "ok"
         t_fault = time.monotonic()
-        rest_since = None  # at rest for 50 ms running
+        # Stopped on command (HALT_STOP: without the poller's stop the program would still be servoing
+        # the step's target), by the poller (FLT every 40 ms), while the loop still sleeps, and then
+        # at rest for 50 ms running (missed cycles read as rest, so the state is what says stopped).
+        # The time is loose: on a loaded machine each of the poller's round trips can take tens of ms.
+        rest_since = None
         while rest_since is None or time.monotonic() - rest_since < 0.05:
             assert time.monotonic() - t_fault < 2.5, "the arm did not stop on the gripper fault"
-            rest_since = None if qd() > 1e-6 else (rest_since or time.monotonic())
-        # Stopped on command (HALT_STOP: without the poller's stop the program would still be servoing
-        # the step's target), by the poller (FLT every 40 ms), while the loop still sleeps. The time is
-        # loose: on a loaded machine each of the poller's socket round trips can take tens of ms.
-        st = observer.wait_for_update()
-        assert int(st.extra[f"output_int_register_{REGS.state}"]) == ProgramState.HALT_STOP  # type: ignore[call-overload]
+            speed, state = qd_and_state()
+            at_rest = speed <= 1e-6 and state == ProgramState.HALT_STOP
+            rest_since = (rest_since or time.monotonic()) if at_rest else None
         assert t.is_alive()
         assert rest_since - t_fault < 1.0
         t.join(20.0)

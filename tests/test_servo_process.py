@@ -386,22 +386,22 @@ def test_the_stop_key_stops_the_arm_at_once_while_the_loop_is_busy(mock: MockURC
         t = threading.Thread(target=loop)
         t.start()
         assert busy.wait(10.0), errors
-        speeds = []
-        for _ in range(50):  # up to 50 ms: stale cycles read qd = 0 on this arm, more of them under load
-            speeds.append(np.abs(mock.robot_state().qd).max())
-            if speeds[-1] > 0.01:
-                break
+        # Still moving when the stop key is pressed (0.3 s of travel were left). A cycle the servo
+        # process misses reads qd = 0 on this arm, several in a row under load: look for up to 0.2 s.
+        t_look = time.monotonic()
+        while np.abs(mock.robot_state().qd).max() <= 0.01:
+            assert time.monotonic() - t_look < 0.2, "the arm was not moving when the stop key was pressed"
             time.sleep(0.001)
-        assert max(speeds) > 0.01  # still moving when the stop key is pressed (0.3 s of travel were left)
         env.halt()
         t_halt = time.monotonic()
-        rest_since = None  # at rest for 50 ms running (one stale cycle reads qd = 0 on this arm)
+        # Stopped on command (HALT_STOP), while the loop still "infers", then at rest for 50 ms running;
+        # missed cycles also read as rest, so the program's state is what says it was stopped.
+        rest_since = None
         while rest_since is None or time.monotonic() - rest_since < 0.05:
             assert time.monotonic() - t_halt < 0.6, "the arm did not stop before the loop looked again"
-            moving = np.abs(mock.robot_state().qd).max() > 1e-6
-            rest_since = None if moving else (rest_since or time.monotonic())
+            at_rest = np.abs(mock.robot_state().qd).max() <= 1e-6 and mock.program.state == ProgramState.HALT_STOP
+            rest_since = (rest_since or time.monotonic()) if at_rest else None
             time.sleep(0.001)
-        assert mock.program.state == ProgramState.HALT_STOP  # stopped on command, while the loop still "infers"
         assert t.is_alive()
         t.join(5.0)
         assert not errors, errors
