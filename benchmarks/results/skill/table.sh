@@ -133,4 +133,8 @@ exec ../../../.venv/bin/python ../../eval_table.py \
   "demos of 2026-12-25, point_radius 0.05, occlusion memory on, training seed 2, diagnostic (rule 8)=radius005_push_s2_dev99_k1_memon.json" \
   "demos of 2026-12-25, point_radius 0.05, occlusion memory on, training seed 2, diagnostic (rule 8)=radius005_sweep-into_s2_dev99_k6_memon.json" \
   "demos of 2026-12-25, point_radius 0.05, occlusion memory on, training seed 2, diagnostic (rule 8)=radius005_sweep-into_s2_dev99_k1_memon.json" \
+  "demos of 2026-12-25, default with the crop ending 0.1 m above the hand, training seed 0, diagnostic (rule 9)=zcrop01_push_s0_dev99_k6.json" \
+  "demos of 2026-12-25, default with the crop ending 0.1 m above the hand, training seed 0, diagnostic (rule 9)=zcrop01_push_s0_dev99_k1.json" \
+  "demos of 2026-12-25, default with the crop ending 0.1 m above the hand, training seed 0, diagnostic (rule 9)=zcrop01_sweep-into_s0_dev99_k6.json" \
+  "demos of 2026-12-25, default with the crop ending 0.1 m above the hand, training seed 0, diagnostic (rule 9)=zcrop01_sweep-into_s0_dev99_k1.json" \
   --out ../skill.md
