@@ -82,7 +82,11 @@ def test_ur_rtde_control_interface_drives_the_mock() -> None:
     p0, p1 = np.array(out["pose_before_movel"]), np.array(out["after_movel"])
     np.testing.assert_allclose(p1[:3] - p0[:3], [0.0, 0.0, -0.05], atol=1e-4)
     servo = np.array(out["after_servo"]) - np.array(out["servo_start"])
-    assert servo[1] == pytest.approx(0.099, abs=0.02)  # followed the stream (servoStop brakes after it)
+    # Followed the stream to its last target, 0.099 rad, then braked at servoStop. The mock takes its
+    # speed from the last cycle's step, so on a loaded machine two targets landing in one 2 ms cycle
+    # make it brake from about 1 rad/s, which takes 0.05 rad more at servoStop's 10 rad/s^2 (0.148
+    # seen with a training beside the suite). A stream not followed stops short of 0.08.
+    assert 0.08 <= servo[1] <= 0.099 + 0.07
     speed = np.array(out["after_speed"]) - np.array(out["speed_start"])
     assert 0.01 < speed[0] < 0.07 and np.allclose(out["qd_after_speed"], 0.0, atol=1e-9)
     assert np.allclose(out["qd_after_stopj"], 0.0, atol=1e-9)
